@@ -1,0 +1,790 @@
+"""The GPS outer loop: `traj_opt`, `mdgps`, and the adversary of the brittleness test.
+
+This is the one module that wires the pieces together (envs -> sampling -> dynamics fit -> C-step
+-> S-step -> logging). Each algorithm's `iteration()` reads as the outline of the method:
+
+    traj_opt:   sample -> fit dynamics -> cost -> step size -> C-step (KL to previous controller)
+    mdgps:      sample -> fit dynamics -> cost -> [first: S-step] -> linearise policy
+                -> step size -> C-step (KL to the linearised policy) -> S-step -> evaluate
+    adversary:  sample with the frozen policy plus the adversary's v -> fit closed-loop dynamics
+                over [x, v] -> adversary cost -c + gamma g -> step size -> C-step on v
+
+Shapes follow the framework: [M conditions, N samples, T steps, ...]. The local controllers
+`u ~ N(K x + k, S)` of all conditions are one batched `LinearGaussianPolicy` [M, T, ...]; the
+C-step solves all conditions at once.
+
+Conventions: samples hold x_0..x_T (`Samples.X_all`) and u_0..u_{T-1}; the fitted dynamics have
+T transitions; the cost has a running part on (x_t, u_t), t < T, and a final part on x_T, which
+the C-step sees folded into the last step through the fitted dynamics (`fold_final_cost`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from gps_idg import sampling
+from gps_idg.algorithms import costs as costs_lib
+from gps_idg.algorithms import cstep as cstep_lib
+from gps_idg.algorithms.dynamics import DynamicsConfig, DynamicsModel, LinearGaussianDynamics
+from gps_idg.config import require
+from gps_idg.policies.linear_gaussian import InitLQRConfig, LinearGaussianPolicy, init_lqr
+from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig, SStepConfig
+from gps_idg.policies.prior import PolicyPriorConfig, PolicyPriorGMM
+from gps_idg.sampling import NoiseConfig
+from gps_idg.tasks import PR2_GAINS, Observation, TaskConfig, build_cost, make_envs
+
+__all__ = [
+    "GPSConfig",
+    "Quadratic",
+    "expand_cost",
+    "fold_final_cost",
+    "LocalControllers",
+    "GPS",
+]
+
+
+@dataclass(frozen=True)
+class GPSConfig:
+    """Settings of the GPS loop (defaults: the peg-insertion MDGPS experiment)."""
+
+    algorithm: Literal["traj_opt", "mdgps"] = "mdgps"
+    """`traj_opt` trains local controllers only; `mdgps` also distils a network policy."""
+    iterations: int = 12
+    """GPS iterations."""
+    num_samples: int = 5
+    """Rollouts per condition per iteration (N)."""
+    kl_step: float = 1.0
+    """KL step per time step: epsilon = kl_step * step_mult * T."""
+    init_step_mult: float = 1.0
+    """Initial step multiplier of every condition."""
+    init_eta: float = 1.0
+    """Initial Lagrange multiplier of the dual search."""
+    step: cstep_lib.StepSizeConfig = cstep_lib.StepSizeConfig()
+    """The step-size rule on predicted versus actual improvement."""
+    cstep: cstep_lib.CStepConfig = cstep_lib.CStepConfig()
+    """The dual search on eta."""
+    noise: NoiseConfig = NoiseConfig()
+    """Exploration noise of the local controllers."""
+    init: InitLQRConfig = InitLQRConfig()
+    """The initial LQR controller on guessed double-integrator dynamics."""
+    init_gains: tuple[float, ...] = tuple(float(g) for g in 1.0 / PR2_GAINS)
+    """Guessed acceleration per unit action of the double integrator (peg: 1 / PR2_GAINS)."""
+    dynamics: DynamicsConfig = DynamicsConfig()
+    """Learned dynamics and their GMM prior."""
+    policy: PolicyNetConfig = PolicyNetConfig()
+    """Network architecture of the global policy (mdgps)."""
+    sstep: SStepConfig = SStepConfig()
+    """S-step settings (mdgps)."""
+    policy_prior: PolicyPriorConfig = PolicyPriorConfig()
+    """Policy-linearisation prior (mdgps)."""
+    evaluate_every: int = 1
+    """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
+
+    def __post_init__(self) -> None:
+        require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
+        require(self.num_samples >= 2, "num_samples", f"must be >= 2, got {self.num_samples}")
+        require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
+        require(self.init_eta > 0, "init_eta", f"must be > 0, got {self.init_eta}")
+        require(self.evaluate_every >= 1, "evaluate_every", f"must be >= 1, got {self.evaluate_every}")
+        lo, hi = self.step.min_step_mult, self.step.max_step_mult
+        require(lo <= self.init_step_mult <= hi, "init_step_mult",
+                f"must lie in [step.min_step_mult, step.max_step_mult] = [{lo}, {hi}]")
+
+
+# --------------------------------------------------------------------------------------------
+# Cost expansion
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Quadratic:
+    """A quadratic cost per condition, 0.5 z' Cm z + z' cv + cc with z = [x; w], w the input.
+
+    Cm [M, T, dXW, dXW], cv [M, T, dXW], cc [M, T] for the running steps, and the final cost
+    at x_T as (A [M, dX, dX], b [M, dX], c [M]).
+    """
+
+    Cm: np.ndarray
+    cv: np.ndarray
+    cc: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+
+
+def _constant(l: np.ndarray, g: np.ndarray, H: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """cc = l - g'z + 0.5 z'Hz: the constant of the expansion about z in absolute coordinates."""
+    return l - np.einsum("...i,...i->...", g, z) + 0.5 * np.einsum("...i,...ij,...j->...", z, H, z)
+
+
+def expand_cost(run: costs_lib.CostDerivatives, fin: costs_lib.CostDerivatives,
+                X_all: np.ndarray, W: np.ndarray) -> Quadratic:
+    """Average over samples the second-order expansions of the cost around each sample.
+
+    Args:
+      run: running derivatives [M, N, T] w.r.t. (x, w) (the input w is u or v).
+      fin: final derivatives [M, N] w.r.t. x_T.
+      X_all: states [M, N, T + 1, dX]; W: inputs [M, N, T, dW].
+    """
+    X = X_all[..., :-1, :]
+    Cm, cv = costs_lib.quadratic_form(run, X, W)
+    z = np.concatenate([X, W], axis=-1)
+    g = np.concatenate([run.lx, run.lu], axis=-1)
+    cc = _constant(run.l, g, Cm, z)
+    xT = X_all[..., -1, :]
+    A, lx, l = fin.lxx, fin.lx, fin.l
+    b = lx - np.einsum("...ij,...j->...i", A, xT)
+    c = _constant(l, lx, A, xT)
+    return Quadratic(Cm=Cm.mean(1), cv=cv.mean(1), cc=cc.mean(1), A=A.mean(1), b=b.mean(1), c=c.mean(1))
+
+
+def fold_final_cost(q: Quadratic, dyn: LinearGaussianDynamics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Cm, cv, cc) with the final cost E[0.5 x_T'A x_T + b'x_T + c] folded into the last step.
+
+    With x_T = F z_{T-1} + f + w, w ~ N(0, Sigma): the last step gains F'AF, F'(Af + b) and
+    c + b'f + 0.5 f'Af + 0.5 tr(A Sigma). Exact for the linear-Gaussian model the C-step uses.
+    """
+    F, f, S = dyn.Fm[..., -1, :, :], dyn.fv[..., -1, :], dyn.dyn_covar[..., -1, :, :]
+    Ft = np.swapaxes(F, -1, -2)
+    Cm, cv, cc = q.Cm.copy(), q.cv.copy(), q.cc.copy()
+    Cm[..., -1, :, :] += Ft @ q.A @ F
+    cv[..., -1, :] += np.einsum("...ij,...j->...i", Ft, np.einsum("...ij,...j->...i", q.A, f) + q.b)
+    cc[..., -1] += (q.c + np.einsum("...i,...i->...", q.b, f)
+                    + 0.5 * np.einsum("...i,...ij,...j->...", f, q.A, f)
+                    + 0.5 * np.einsum("...ij,...ji->...", q.A, S))
+    return Cm, cv, cc
+
+
+def _stack_dynamics(dyns: Sequence[LinearGaussianDynamics]) -> LinearGaussianDynamics:
+    return LinearGaussianDynamics(
+        Fm=np.stack([d.Fm for d in dyns]), fv=np.stack([d.fv for d in dyns]),
+        dyn_covar=np.stack([d.dyn_covar for d in dyns]), x0mu=np.stack([d.x0mu for d in dyns]),
+        x0sigma=np.stack([d.x0sigma for d in dyns]),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Local controllers: dynamics, step size and C-step over all conditions
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Previous:
+    """What the step-size rule needs of the previous iteration."""
+
+    reference: LinearGaussianPolicy
+    dynamics: LinearGaussianDynamics
+    Cm: np.ndarray
+    cv: np.ndarray
+    cc: np.ndarray
+
+
+class LocalControllers:
+    """Linear-Gaussian controllers of M conditions on one input (u, or the adversary's v).
+
+    Holds the controllers, their learned dynamics models, eta and step_mult, and performs the
+    dynamics fit, the step-size rule and the KL-constrained C-step for all conditions at once.
+    """
+
+    def __init__(self, controllers: LinearGaussianPolicy, dynamics: DynamicsConfig,
+                 rng: np.random.Generator, kl_step: float, init_eta: float, init_step_mult: float,
+                 step: cstep_lib.StepSizeConfig, cstep: cstep_lib.CStepConfig):
+        M = controllers.batch_shape[0]
+        self.controllers = controllers
+        self.models = [DynamicsModel(dynamics, rng=np.random.default_rng(rng.integers(2**63)))
+                       for _ in range(M)]
+        self.kl_step, self.step, self.cstep_config = kl_step, step, cstep
+        self.eta = np.full(M, float(init_eta))
+        self.step_mult = np.full(M, float(init_step_mult))
+        self.dynamics: LinearGaussianDynamics | None = None
+        self.previous: _Previous | None = None
+        self.last: dict[str, np.ndarray] = {}
+
+    @property
+    def M(self) -> int:
+        return len(self.models)
+
+    def fit_dynamics(self, X_all: np.ndarray, W: np.ndarray) -> dict[str, float]:
+        """Fit each condition's dynamics on its samples; returns the diagnostics to log."""
+        pre_error = np.nan
+        if self.dynamics is not None:  # error of last iteration's model on these new samples
+            from gps_idg.algorithms.dynamics import prediction_error
+
+            pre_error = float(np.mean([prediction_error(self.dynamics_of(m), X_all[m], W[m])
+                                       for m in range(self.M)]))
+        dyns = [model.update(X_all[m], W[m]) for m, model in enumerate(self.models)]
+        self.dynamics = _stack_dynamics(dyns)
+        diags = [model.diagnostics() for model in self.models]
+        mix = [d.mixture for d in diags if d.mixture is not None]
+        out = {"dynamics/prediction_error": pre_error}
+        if mix:
+            out["dynamics/clusters"] = float(np.mean([d.clusters for d in mix]))
+            out["dynamics/em_iterations"] = float(np.mean([d.em_iterations for d in mix]))
+            out["dynamics/log_likelihood"] = float(np.mean([d.log_likelihood for d in mix]))
+        return out
+
+    def dynamics_of(self, m: int) -> LinearGaussianDynamics:
+        d = self.dynamics
+        return LinearGaussianDynamics(Fm=d.Fm[m], fv=d.fv[m], dyn_covar=d.dyn_covar[m],
+                                      x0mu=d.x0mu[m], x0sigma=d.x0sigma[m])
+
+    def adjust_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray,
+                    cc: np.ndarray) -> dict[str, np.ndarray]:
+        """The step-size rule, then remember this iteration for the next one.
+
+        `reference` is the controller whose improvement is measured: for traj_opt the
+        controllers that produced this iteration's samples, for MDGPS the linearised policy.
+        """
+        out: dict[str, np.ndarray] = {}
+        if self.previous is not None:
+            p = self.previous
+            prev_laplace = cstep_lib.laplace_cost(p.reference, p.dynamics, p.Cm, p.cv, p.cc)
+            prev_predicted = cstep_lib.laplace_cost(reference, p.dynamics, p.Cm, p.cv, p.cc)
+            cur_laplace = cstep_lib.laplace_cost(reference, self.dynamics, Cm, cv, cc)
+            predicted, actual = cstep_lib.step_improvements(prev_laplace, prev_predicted, cur_laplace)
+            self.step_mult = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
+            out = {"predicted": predicted, "actual": actual}
+        self.previous = _Previous(reference, self.dynamics, Cm, cv, cc)
+        return out
+
+    def c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray) -> cstep_lib.CStepResult:
+        """KL-constrained LQR on the fitted dynamics for every condition; updates the controllers."""
+        T = reference.T
+        eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, T)
+        res = cstep_lib.kl_constrained_step(self.dynamics, Cm, cv, reference, eps, self.eta,
+                                            self.cstep_config)
+        self.controllers = res.policy
+        self.eta = np.asarray(res.eta, dtype=float)
+        return res
+
+    # ---------------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict:
+        prev = None
+        if self.previous is not None:
+            p = self.previous
+            prev = {"reference": _policy_state(p.reference), "dynamics": _dynamics_state(p.dynamics),
+                    "Cm": p.Cm, "cv": p.cv, "cc": p.cc}
+        return {
+            "controllers": _policy_state(self.controllers),
+            "models": [_model_state(m) for m in self.models],
+            "eta": self.eta, "step_mult": self.step_mult,
+            "dynamics": None if self.dynamics is None else _dynamics_state(self.dynamics),
+            "previous": prev,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.controllers = _policy_from(state["controllers"])
+        for model, s in zip(self.models, state["models"]):
+            _load_model_state(model, s)
+        self.eta, self.step_mult = state["eta"], state["step_mult"]
+        self.dynamics = None if state["dynamics"] is None else LinearGaussianDynamics(**state["dynamics"])
+        p = state["previous"]
+        self.previous = None if p is None else _Previous(
+            _policy_from(p["reference"]), LinearGaussianDynamics(**p["dynamics"]), p["Cm"], p["cv"], p["cc"])
+
+
+def _policy_state(p: LinearGaussianPolicy) -> dict:
+    return {"K": p.K, "k": p.k, "pol_covar": p.pol_covar}
+
+
+def _policy_from(s: dict) -> LinearGaussianPolicy:
+    return LinearGaussianPolicy(s["K"], s["k"], s["pol_covar"])
+
+
+def _dynamics_state(d: LinearGaussianDynamics) -> dict:
+    return {"Fm": d.Fm, "fv": d.fv, "dyn_covar": d.dyn_covar, "x0mu": d.x0mu, "x0sigma": d.x0sigma}
+
+
+_GMM_FITTED = ("weights_", "means_", "covariances_", "precisions_cholesky_", "precisions_",
+               "converged_", "n_iter_", "lower_bound_")
+
+
+def _mixture_state(mixture: Any) -> dict:
+    """Everything a `GaussianMixturePrior` needs to continue exactly (arrays and numbers only)."""
+    state = {"rng": _rng_state(mixture._rng), "points": int(mixture.points), "gmm": None}
+    gmm = mixture.gmm
+    if gmm is not None:
+        state["gmm"] = {"params": {k: v for k, v in gmm.get_params().items()},
+                        "fitted": {k: getattr(gmm, k) for k in _GMM_FITTED if hasattr(gmm, k)}}
+    return state
+
+
+def _load_mixture_state(mixture: Any, state: dict) -> None:
+    from sklearn.mixture import GaussianMixture
+
+    _set_rng_state(mixture._rng, state["rng"])
+    mixture.points = int(state["points"])
+    if state["gmm"] is None:
+        mixture.gmm = None
+        return
+    gmm = GaussianMixture(**state["gmm"]["params"])
+    for k, v in state["gmm"]["fitted"].items():
+        setattr(gmm, k, v)
+    mixture.gmm = gmm
+
+
+def _model_state(model: DynamicsModel) -> dict:
+    prior = model.prior
+    return {"prior": None if prior is None else {"X": prior.X, "U": prior.U, "mixture": _mixture_state(prior.mixture)}}
+
+
+def _load_model_state(model: DynamicsModel, state: dict) -> None:
+    if state["prior"] is not None:
+        model.prior.X, model.prior.U = state["prior"]["X"], state["prior"]["U"]
+        _load_mixture_state(model.prior.mixture, state["prior"]["mixture"])
+
+
+def _rng_state(rng: np.random.Generator) -> dict:
+    return rng.bit_generator.state
+
+
+def _set_rng_state(rng: np.random.Generator, state: dict) -> None:
+    rng.bit_generator.state = state
+
+
+# --------------------------------------------------------------------------------------------
+# The GPS loop
+# --------------------------------------------------------------------------------------------
+
+
+def _mean_metric(values: np.ndarray) -> float:
+    return float(np.mean(values)) if np.size(values) else float("nan")
+
+
+class GPS:
+    """Guided policy search on one task: `traj_opt` or `mdgps` (see the module docstring).
+
+    Args:
+      config: the loop's settings.
+      task: environment, conditions, horizon, cost.
+      seed: seeds every random draw (sampling, mixtures, network, minibatches).
+      monitor: an optional `gps_idg.monitor.Monitor` for TensorBoard.
+      progress: show a progress bar.
+    """
+
+    def __init__(self, config: GPSConfig, task: TaskConfig, seed: int, monitor: Any = None,
+                 progress: bool = False):
+        self.config, self.task, self.seed = config, task, int(seed)
+        self.monitor = monitor
+        self.envs = make_envs(task, task.train_conditions, self.seed)
+        self.heldout_envs = make_envs(task, task.heldout_conditions, self.seed + 7919)
+        self.costs = [build_cost(task, env) for env in self.envs]
+        self.heldout_costs = [build_cost(task, env) for env in self.heldout_envs]
+        env0 = self.envs[0]
+        self.T, self.dX, self.dU = int(env0.T), int(env0.dX), int(env0.dU)
+        self.rng = np.random.default_rng([self.seed, 1])
+        x0 = np.stack([env.x0 for env in self.envs])
+        gains = np.asarray(config.init_gains, dtype=float)
+        initial = init_lqr(x0, self.dU, self.T, float(env0.dt), gains, config.init)
+        self.local = LocalControllers(initial, config.dynamics, self.rng, config.kl_step, config.init_eta,
+                                      config.init_step_mult, config.step, config.cstep)
+        self.observation = Observation.for_envs(task, self.envs)
+        self.heldout_observation = (Observation.for_envs(task, self.heldout_envs)
+                                    if self.heldout_envs else None)
+        self.policy = None
+        if config.algorithm == "mdgps":
+            self.policy = GaussianMLPPolicy(self.observation.dO, self.dU, config.policy, seed=self.seed)
+            self.policy_priors = [PolicyPriorGMM(config.policy_prior, rng=np.random.default_rng(self.rng.integers(2**63)))
+                                  for _ in self.envs]
+        self.iteration_index = 0
+        self.history: list[dict] = []
+        self.progress = progress
+
+    @property
+    def M(self) -> int:
+        return len(self.envs)
+
+    # ---------------------------------------------------------------- pieces of an iteration
+    def network_controller(self, observation: Observation) -> Callable:
+        """The network policy as a batched sampler controller act(t, x [M, N, dX], noise)."""
+        policy = self.policy
+
+        def act(t: int, x: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+            return policy.act(t, observation(x), noise)
+
+        return act
+
+    def _cost(self, cost_fns: Sequence[costs_lib.TrajectoryCost], X_all: np.ndarray, U: np.ndarray):
+        """Per-condition derivatives stacked to [M, N, T] (running) and [M, N] (final)."""
+        parts = [fn(X_all[m], U[m]) for m, fn in enumerate(cost_fns)]
+        run = _stack_derivatives([p[0] for p in parts])
+        fin = _stack_derivatives([p[1] for p in parts])
+        return run, fin
+
+    def total_cost(self, cost_fns, samples: sampling.Samples) -> np.ndarray:
+        """Total cost [M, N] of each rollout."""
+        X_all = samples.X_all
+        return np.stack([fn.total(X_all[m], samples.U[m]) for m, fn in enumerate(cost_fns)])
+
+    def _targets(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local controllers' mean actions [M, N, T, dU] at X [M, N, T, dX] and precisions."""
+        c = self.local.controllers
+        mu = np.einsum("mtij,mntj->mnti", c.K, X) + c.k[:, None]
+        prc = np.broadcast_to(c.inv_pol_covar[:, None], X.shape[:3] + (self.dU, self.dU))
+        return mu, prc
+
+    def _s_step(self, X: np.ndarray) -> dict[str, float]:
+        cfg = self.config.sstep
+        mu, prc = self._targets(X)
+        seed = int(self.rng.integers(2**31))
+        res = self.policy.fit(self.observation(X), mu, prc, seed=seed, config=cfg)
+        first = float(res.losses[0]) if res.losses.size else float("nan")
+        return {"losses/policy": res.final_loss, "losses/policy_initial": first}
+
+    def _linearise_policy(self, X: np.ndarray) -> LinearGaussianPolicy:
+        """Fit the policy prior on the buffer and linearise the policy at the samples."""
+        obs = self.observation(X)
+        lins = []
+        for m, prior in enumerate(self.policy_priors):
+            prior.update(X[m], lambda o: self.policy.prob(o)[0], obs=obs[m])
+            pol_mu, pol_sig = self.policy.prob(obs[m])
+            lins.append(prior.fit(X[m], pol_mu, pol_sig))
+        return LinearGaussianPolicy(np.stack([l.pol_K for l in lins]), np.stack([l.pol_k for l in lins]),
+                                    np.stack([l.pol_S for l in lins]))
+
+    def evaluate(self) -> dict[str, Any]:
+        """Noiseless rollouts of the network policy (mdgps) or the local controllers (traj_opt)."""
+        out: dict[str, Any] = {}
+        if self.policy is None:
+            train = sampling.sample_noiseless(self.envs, self.local.controllers)
+        else:
+            train = sampling.sample_noiseless(self.envs, self.network_controller(self.observation))
+        metrics = _metrics(self.envs, train)
+        out["train_success"] = metrics["success"]
+        out["train_final_distance"] = metrics["distance"]
+        out["train_cost"] = self.total_cost(self.costs, train)[:, 0]
+        if self.policy is not None and self.heldout_envs:
+            held = sampling.sample_noiseless(self.heldout_envs, self.network_controller(self.heldout_observation))
+            hm = _metrics(self.heldout_envs, held)
+            out["heldout_success"] = hm["success"]
+            out["heldout_final_distance"] = hm["distance"]
+            out["heldout_cost"] = self.total_cost(self.heldout_costs, held)[:, 0]
+        return out
+
+    # ---------------------------------------------------------------- the iteration
+    def iteration(self) -> dict[str, Any]:
+        """One GPS iteration; returns its metrics (also logged to TensorBoard)."""
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._iteration()
+
+    def _iteration(self) -> dict[str, Any]:
+        itr, cfg, times = self.iteration_index, self.config, {}
+        start = tic = time.perf_counter()
+        sampled_from = self.local.controllers
+        samples = sampling.sample(self.envs, sampled_from, cfg.num_samples, self.rng, cfg.noise)
+        times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
+
+        logs = self.local.fit_dynamics(samples.X_all, samples.U)
+        times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
+
+        run, fin = self._cost(self.costs, samples.X_all, samples.U)
+        quad = expand_cost(run, fin, samples.X_all, samples.U)
+        Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
+        sample_cost = self.total_cost(self.costs, samples).mean(axis=1)
+
+        sstep_logs: dict[str, float] = {}
+        times["sstep"] = 0.0
+        if self.policy is not None:
+            tic = time.perf_counter()
+            if itr == 0:  # the first policy imitates the initial controllers
+                sstep_logs = self._s_step(samples.X)
+            reference = self._linearise_policy(samples.X)
+            times["sstep"] += time.perf_counter() - tic
+        else:
+            reference = sampled_from
+
+        tic = time.perf_counter()
+        improvement = self.local.adjust_step(reference, Cm, cv, cc)
+        step_mult = self.local.step_mult.copy()
+        res = self.local.c_step(reference, Cm, cv)
+        times["cstep"] = time.perf_counter() - tic
+
+        if self.policy is not None:
+            tic = time.perf_counter()
+            sstep_logs = self._s_step(samples.X)
+            times["sstep"] += time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        last = itr == cfg.iterations - 1
+        evaluation = self.evaluate() if (itr % cfg.evaluate_every == 0 or last) else {}
+        times["evaluation"] = time.perf_counter() - tic
+        times["iteration"] = time.perf_counter() - start
+
+        record = {
+            "iteration": itr,
+            "cost_per_condition": sample_cost,
+            "cost_mean": float(sample_cost.mean()),
+            "kl": np.asarray(res.kl), "epsilon": np.asarray(res.epsilon), "eta": np.asarray(res.eta),
+            "step_mult": step_mult,
+            "dual_iterations": np.asarray(res.iterations),
+            "cstep_converged": np.asarray(res.converged),
+            **{k.split("/")[1]: v for k, v in logs.items()},
+            **{k.split("/")[1]: v for k, v in sstep_logs.items()},
+            **evaluation,
+        }
+        if improvement:
+            record["predicted_improvement"] = improvement["predicted"]
+            record["actual_improvement"] = improvement["actual"]
+        self._log(record, times, logs, sstep_logs)
+        self.history.append(_jsonable(record))
+        self.iteration_index += 1
+        return record
+
+    def _log(self, record: dict, times: dict, logs: dict, sstep_logs: dict) -> None:
+        if self.monitor is None:
+            return
+        itr = record["iteration"]
+        scalars = {f"time/{k}": v for k, v in times.items()}
+        scalars.update(logs)
+        scalars.update(sstep_logs)
+        scalars["cost/mean"] = record["cost_mean"]
+        scalars["cstep/dual_iterations"] = float(np.mean(record["dual_iterations"]))
+        for m in range(self.M):
+            scalars[f"cost/condition_{m}"] = record["cost_per_condition"][m]
+            scalars[f"cstep/kl_condition_{m}"] = record["kl"][m]
+            scalars[f"cstep/epsilon_condition_{m}"] = record["epsilon"][m]
+            scalars[f"cstep/eta_condition_{m}"] = record["eta"][m]
+            scalars[f"cstep/step_mult_condition_{m}"] = record["step_mult"][m]
+            if "predicted_improvement" in record:
+                scalars[f"cost/predicted_improvement_{m}"] = record["predicted_improvement"][m]
+                scalars[f"cost/actual_improvement_{m}"] = record["actual_improvement"][m]
+        if "train_success" in record:
+            scalars["eval/train_success_rate"] = float(np.mean(record["train_success"]))
+            scalars["eval/train_final_distance"] = float(np.mean(record["train_final_distance"]))
+            for m in range(self.M):
+                scalars[f"eval/final_distance_condition_{m}"] = record["train_final_distance"][m]
+            if self.policy is not None:
+                for m in range(self.M):
+                    scalars[f"policy/cost_condition_{m}"] = record["train_cost"][m]
+                scalars["policy/cost_mean"] = float(np.mean(record["train_cost"]))
+        if "heldout_success" in record:
+            scalars["eval/heldout_success_rate"] = _mean_metric(record["heldout_success"])
+            scalars["eval/heldout_final_distance"] = _mean_metric(record["heldout_final_distance"])
+        self.monitor.scalars({k: v for k, v in scalars.items() if v is not None}, itr)
+        self.monitor.flush()
+
+    # ---------------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict:
+        state = {
+            "iteration_index": self.iteration_index,
+            "rng": _rng_state(self.rng),
+            "local": self.local.state_dict(),
+            "history": self.history,
+        }
+        if self.policy is not None:
+            state["policy"] = {k: v.clone() for k, v in self.policy.state_dict().items()}
+            state["policy_priors"] = [
+                {"X": p.X, "obs": p.obs, "mixture": _mixture_state(p.mixture)} for p in self.policy_priors
+            ]
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.iteration_index = int(state["iteration_index"])
+        _set_rng_state(self.rng, state["rng"])
+        self.local.load_state_dict(state["local"])
+        self.history = list(state["history"])
+        if self.policy is not None:
+            self.policy.load_state_dict(state["policy"])
+            for prior, s in zip(self.policy_priors, state["policy_priors"]):
+                prior.X, prior.obs = s["X"], s["obs"]
+                _load_mixture_state(prior.mixture, s["mixture"])
+
+
+def _stack_derivatives(parts: Sequence[costs_lib.CostDerivatives]) -> costs_lib.CostDerivatives:
+    names = ("l", "lx", "lu", "lxx", "luu", "lux")
+    return costs_lib.CostDerivatives(**{n: np.stack([getattr(p, n) for p in parts]) for n in names},
+                                     dV=parts[0].dV)
+
+
+def _metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
+    """Task metrics of the first rollout of each condition: distance [M] and success [M]."""
+    X_all = samples.X_all
+    out = [env.metrics(X_all[m, 0]) for m, env in enumerate(envs)]
+    return {
+        "distance": np.array([float(o["distance"]) for o in out]),
+        "success": np.array([bool(o["success"]) for o in out]),
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    """numpy values as plain Python, NaN as None (valid JSON)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# The adversary of the brittleness test: GPS on the disturbance v against a frozen policy
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AdversaryConfig:
+    """Settings of the adversary stage (the seed paper's Algorithm 1, done as GPS on v)."""
+
+    iterations: int = 11
+    """GPS iterations of the adversary per gamma."""
+    num_samples: int = 5
+    """Rollouts per condition per iteration."""
+    kl_step: float = 1.0
+    """KL step per time step of the adversary's C-step."""
+    init_std: float = 1.0
+    """Standard deviation of the initial zero-mean adversary, in units of `disturbance_scale`."""
+    disturbance_scale: tuple[float, ...] = ()
+    """Per-dimension scale of v (N m); () uses the environment's `disturbance_scale` (or ones)."""
+    penalty: Literal["quadratic", "cosh"] = "quadratic"
+    """g(v): 0.5 sum(wv v^2), or alpha^2 (cosh(wv v) - 1) summed over entries."""
+    penalty_weights: tuple[float, ...] = ()
+    """wv of g; () uses the task's torque-cost weights (peg: torque_scale / PR2_GAINS)."""
+    step: cstep_lib.StepSizeConfig = cstep_lib.StepSizeConfig()
+    """Step-size rule of the adversary's KL bound."""
+    cstep: cstep_lib.CStepConfig = cstep_lib.CStepConfig()
+    """Dual search of the adversary's C-step."""
+    noise: NoiseConfig = NoiseConfig()
+    """Exploration noise of the adversary."""
+    dynamics: DynamicsConfig = DynamicsConfig()
+    """Learned closed-loop dynamics x' ~ f(x, v) and their prior."""
+
+    def __post_init__(self) -> None:
+        require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
+        require(self.num_samples >= 2, "num_samples", f"must be >= 2, got {self.num_samples}")
+        require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
+        require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
+
+
+def penalty_weights(task: TaskConfig, config: AdversaryConfig, dV: int) -> np.ndarray:
+    """wv of the disturbance penalty g (weighted like the torque cost unless set)."""
+    from gps_idg.tasks import PR2_GAINS, PegCostConfig
+
+    if config.penalty_weights:
+        w = np.asarray(config.penalty_weights, dtype=float)
+    elif isinstance(task.cost, PegCostConfig):
+        w = task.cost.torque_scale / PR2_GAINS
+    else:
+        w = np.asarray(task.cost.control_weights, dtype=float)
+    if w.shape != (dV,):
+        raise ValueError(f"penalty weights must have {dV} entries, got {w.shape}")
+    return w
+
+
+class Adversary:
+    """Trains linear-Gaussian adversaries v ~ N(Kv x + kv, Sv) against a frozen policy.
+
+    The adversary minimises E[sum_t -c(x_t, pi(x_t)) + gamma g(v_t)] (it maximises the policy's
+    cost minus gamma times its effort). Its quadratic model of c sees the policy's actions through
+    the policy's Jacobian, u = pi(x): c_x + J' c_u and c_xx + J' c_uu J + J' c_ux + c_ux' J.
+
+    Args:
+      policy_act: the frozen policy as a sampler controller act(t, x [M, N, dX], noise).
+      policy_jacobian: d pi / d x at states [..., dX] -> [..., dU, dX].
+      envs, cost_fns: one environment and task cost per condition.
+      gamma: the penalty weight of the adversary's effort.
+      config, task: settings; seed: every random draw of this adversary.
+    """
+
+    def __init__(self, policy_act: Callable, policy_jacobian: Callable, envs: Sequence[Any],
+                 cost_fns: Sequence[costs_lib.TrajectoryCost], gamma: float, config: AdversaryConfig,
+                 task: TaskConfig, seed: int):
+        self.policy_act, self.policy_jacobian = policy_act, policy_jacobian
+        self.envs, self.cost_fns, self.gamma, self.config = list(envs), list(cost_fns), float(gamma), config
+        env0 = self.envs[0]
+        self.T, self.dX, self.dU, self.dV = int(env0.T), int(env0.dX), int(env0.dU), int(env0.dV)
+        self.rng = np.random.default_rng([int(seed), 2])
+        scale = np.asarray(config.disturbance_scale or getattr(env0, "disturbance_scale", np.ones(self.dV)),
+                           dtype=float)
+        M = len(self.envs)
+        cov = np.broadcast_to(np.diag((config.init_std * scale) ** 2), (M, self.T, self.dV, self.dV))
+        initial = LinearGaussianPolicy(np.zeros((M, self.T, self.dV, self.dX)), np.zeros((M, self.T, self.dV)), cov)
+        self.local = LocalControllers(initial, config.dynamics, self.rng, config.kl_step, 1.0, 1.0,
+                                      config.step, config.cstep)
+        wv = penalty_weights(task, config, self.dV)
+        self.penalty = costs_lib.DisturbancePenalty(gamma=self.gamma, form=config.penalty, wv=wv)
+        self.history: list[dict] = []
+
+    def _effort(self, V: np.ndarray) -> np.ndarray:
+        """g(v_t) summed over time [M, N] (penalty divided by gamma, so it does not depend on it)."""
+        d = costs_lib.DisturbancePenalty(gamma=1.0, form=self.config.penalty, wv=self.penalty.wv)
+        zeros_u = np.zeros(V.shape[:-1] + (self.dU,))
+        return -d(np.zeros(V.shape[:-1] + (self.dX,)), zeros_u, V).l.sum(-1)
+
+    def _task_cost(self, samples: sampling.Samples) -> np.ndarray:
+        X_all = samples.X_all
+        return np.stack([fn.total(X_all[m], samples.U[m]) for m, fn in enumerate(self.cost_fns)])
+
+    def _quadratic(self, samples: sampling.Samples) -> Quadratic:
+        """Expansion of -c(x, pi(x)) + gamma g(v) in (x, v), averaged over samples."""
+        X_all, U, V = samples.X_all, samples.U, samples.V
+        parts = [fn(X_all[m], U[m]) for m, fn in enumerate(self.cost_fns)]
+        run = _stack_derivatives([p[0] for p in parts])
+        fin = _stack_derivatives([p[1] for p in parts])
+        J = self.policy_jacobian(samples.X)  # [M, N, T, dU, dX]
+        Jt = np.swapaxes(J, -1, -2)
+        lx = run.lx + np.einsum("...ji,...j->...i", J, run.lu)
+        lxx = (run.lxx + Jt @ run.luu @ J + Jt @ run.lux + np.swapaxes(run.lux, -1, -2) @ J)
+        pen = self.penalty(samples.X, U, V)  # -gamma g(v), derivatives in the v block
+        closed = costs_lib.CostDerivatives(
+            l=-(run.l + pen.l), lx=-lx, lu=-pen.lu[..., self.dU:], lxx=-lxx,
+            luu=-pen.luu[..., self.dU:, self.dU:], lux=np.zeros(V.shape + (self.dX,)))
+        final = costs_lib.CostDerivatives(l=-fin.l, lx=-fin.lx, lu=fin.lu, lxx=-fin.lxx, luu=fin.luu,
+                                          lux=fin.lux)
+        return expand_cost(closed, final, X_all, V)
+
+    def _rollouts(self, noiseless: bool) -> sampling.Samples:
+        if noiseless:
+            return sampling.sample_noiseless(self.envs, self.policy_act, adversary=self.local.controllers)
+        quiet = NoiseConfig(scale=0.0)
+        return sampling.sample(self.envs, self.policy_act, self.config.num_samples, self.rng, quiet,
+                               adversary=self.local.controllers, adversary_noise=self.config.noise)
+
+    def evaluate(self) -> dict[str, Any]:
+        """The policy against the noiseless (mean) adversary: objective, cost, success, effort."""
+        s = self._rollouts(noiseless=True)
+        cost = self._task_cost(s)[:, 0]
+        effort = self._effort(s.V)[:, 0]
+        metrics = _metrics(self.envs, s)
+        return {
+            "objective": cost - self.gamma * effort, "policy_cost": cost, "effort": effort,
+            "success": metrics["success"], "final_distance": metrics["distance"],
+        }
+
+    def iteration(self) -> dict[str, Any]:
+        with threadpool_limits(limits=1, user_api="blas"):
+            sampled_from = self.local.controllers
+            samples = self._rollouts(noiseless=False)
+            self.local.fit_dynamics(samples.X_all, samples.V)
+            q = self._quadratic(samples)
+            Cm, cv, cc = fold_final_cost(q, self.local.dynamics)
+            self.local.adjust_step(sampled_from, Cm, cv, cc)
+            res = self.local.c_step(sampled_from, Cm, cv)
+            cost = self._task_cost(samples)
+            effort = self._effort(samples.V)
+            record = {
+                "sample_objective": (cost - self.gamma * effort).mean(1),
+                "sample_policy_cost": cost.mean(1), "sample_effort": effort.mean(1),
+                "kl": np.asarray(res.kl), "eta": np.asarray(res.eta),
+            }
+        self.history.append(_jsonable(record))
+        return record
+
+    def run(self, monitor: Any = None, label: str = "") -> dict[str, Any]:
+        """All iterations, then the evaluation against the final adversary."""
+        for i in range(self.config.iterations):
+            rec = self.iteration()
+            if monitor is not None and label:
+                monitor.scalars({f"adversary_{label}/objective": float(rec["sample_objective"].mean()),
+                                 f"adversary_{label}/policy_cost": float(rec["sample_policy_cost"].mean())}, i)
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self.evaluate()

@@ -1,0 +1,446 @@
+"""Iterative trajectory optimisation on a model with derivatives: iLQG and the minimax iDG.
+
+Notation:
+
+=================  ======================  ==================================================
+symbol             shape                   meaning
+=================  ======================  ==================================================
+xs                 [T+1, dX]               nominal states x_0 .. x_T
+us, vs             [T, dU], [T, dV]        nominal controls (minimiser) and disturbances
+fx, fu, fv         [T, dX, dX|dU|dV]       dynamics Jacobians along the nominal trajectory
+K, k               [T, dU, dX], [T, dU]    u player's feedback and feedforward (delta form)
+Kv, kv             [T, dV, dX], [T, dV]    v player's (iDG)
+J                  float                   total cost sum_t l_t(x_t, u_t, v_t) + l_T(x_T)
+mu                 float                   regulariser: +mu on Q_uu, -mu on Q_vv
+=================  ======================  ==================================================
+
+Each iteration linearises the dynamics and expands the cost to second order around the nominal
+trajectory; the backward pass (``lqr.lqr_backward`` or, for the game, ``idg.game_backward``) runs
+in delta coordinates (fv = 0, cv = [lx; lu]; the final cost enters as the terminal value). The
+forward pass rolls out the real model with
+
+    u_hat_t = u_t + alpha k_t  + K_t  (x_hat_t - x_t)
+    v_hat_t = v_t + alpha kv_t + Kv_t (x_hat_t - x_t)      (iDG only)
+
+for alpha in ``alphas`` (backtracking, largest first), and accepts the first step whose actual
+over expected change of J, z = (J_hat - J) / (alpha dV0 + alpha^2 dV1), exceeds ``c_accept``
+(the backward pass's ``dV``; for the game it includes the u-v cross term that the seed paper
+omits). A failed backward pass (Q_uu not PD, or for the game the saddle condition failing) or a
+failed line search increases mu; an accepted step decreases it. Schedules:
+
+- ``tassa`` (Tassa, Erez & Todorov 2012): increase delta <- max(delta0, delta delta0),
+  mu <- max(mu_min, mu delta); decrease delta <- min(1/delta0, delta / delta0),
+  mu <- mu delta, or 0 when that falls below mu_min.
+- ``paper`` (seed paper): increase mu <- 1.1 mu, decrease mu <- 0.09 mu (floored at mu_min),
+  starting from mu = rho0 = 1.
+
+The iteration stops (converged) when an accepted step changes J by less than ``tol_rel`` |J|,
+or when the feedforward is small: mean_t max_i |k_t,i| / (|u_t,i| + 1) < ``tol_grad`` (both
+players' feedforward for iDG). It stops unconverged at ``max_iter`` or when mu exceeds ``mu_max``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from gps_idg.algorithms.costs import TrajectoryCost
+from gps_idg.algorithms.idg import GameResult, game_backward
+from gps_idg.algorithms.lqr import LQRResult, lqr_backward
+
+__all__ = [
+    "Model",
+    "TrajOptConfig",
+    "TrajOptResult",
+    "ilqg",
+    "idg",
+    "rollout",
+    "fd_linearize",
+    "initial_disturbance",
+]
+
+StepFn = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
+LinearizeFn = Callable[
+    [np.ndarray, np.ndarray, np.ndarray | None],
+    tuple[np.ndarray, np.ndarray, np.ndarray | None],
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """A discrete-time model x' = step(x, u, v) with Jacobians along trajectories."""
+
+    step: StepFn
+    """One step from a single state: (x [dX], u [dU], v [dV] or None) -> x' [dX]."""
+    linearize: LinearizeFn
+    """(xs [T, dX], us [T, dU], vs [T, dV] or None) -> (fx [T, dX, dX], fu [T, dX, dU],
+    fv [T, dX, dV] or None), the Jacobians of step at each (x_t, u_t, v_t)."""
+
+    @classmethod
+    def from_env(cls, env: Any) -> Model:
+        """Wrap an environment's ``step_state`` and ``linearize`` (docs/architecture.md).
+
+        Uses the full-state Jacobians of the environment's ``Linearization``
+        (``fx_full``, ``fu_full``, ``fv_full``: the physics Jacobians chained with the state map).
+        """
+
+        def linearize(xs, us, vs):
+            lin = env.linearize(xs, us, vs)
+            return lin.fx_full, lin.fu_full, (lin.fv_full if vs is not None else None)
+
+        return cls(step=env.step_state, linearize=linearize)
+
+
+def fd_linearize(step: StepFn, eps: float = 1e-6) -> LinearizeFn:
+    """Central finite-difference Jacobians of ``step`` (for models without analytic ones)."""
+
+    def jac(f, a):
+        cols = []
+        for i in range(a.size):
+            e = np.zeros_like(a)
+            e[i] = eps
+            cols.append((f(a + e) - f(a - e)) / (2 * eps))
+        return np.stack(cols, axis=-1)
+
+    def linearize(xs, us, vs):
+        T = us.shape[0]
+        fx, fu, fv = [], [], []
+        for t in range(T):
+            x, u = xs[t], us[t]
+            v = None if vs is None else vs[t]
+            fx.append(jac(lambda a: step(a, u, v), x))
+            fu.append(jac(lambda a: step(x, a, v), u))
+            if vs is not None:
+                fv.append(jac(lambda a: step(x, u, a), v))
+        return np.stack(fx), np.stack(fu), (np.stack(fv) if vs is not None else None)
+
+    return linearize
+
+
+def initial_disturbance(
+    rng: np.random.Generator, T: int, dV: int, variance: float = 2.0, smooth: float = 2.0
+) -> np.ndarray:
+    """The seed paper's initial adversary schedule: Gaussian-filtered N(0, variance I) noise.
+
+    White noise [T, dV] is filtered along time with a Gaussian kernel of ``smooth`` steps
+    (standard deviation) and rescaled per channel to the given variance.
+    """
+    w = rng.standard_normal((T, dV))
+    if smooth > 0:
+        w = gaussian_filter1d(w, smooth, axis=0, mode="nearest")
+        w = w / np.maximum(w.std(axis=0, keepdims=True), 1e-12)
+    return np.sqrt(variance) * w
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajOptConfig:
+    """Settings of ``ilqg`` and ``idg``."""
+
+    max_iter: int = 100
+    """Maximum number of iterations (each: one backward pass that succeeds plus a line search)."""
+    tol_rel: float = 1e-7
+    """Stop when an accepted step changes J by less than tol_rel * |J|."""
+    tol_grad: float = 1e-5
+    """Stop when mean_t max_i |k_t,i| / (|u_t,i| + 1) falls below this."""
+    alphas: tuple[float, ...] = tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
+    """Line-search step sizes, tried in order (backtracking)."""
+    c_accept: float = 0.5
+    """Accept a step when actual / expected change of J exceeds this (seed paper: 0.5)."""
+    schedule: Literal["tassa", "paper"] = "tassa"
+    """Regularisation schedule (module docstring)."""
+    mu_init: float = 1.0
+    """Initial regulariser (the paper's rho0 = 1)."""
+    mu_min: float = 1e-6
+    """Smallest nonzero regulariser."""
+    mu_max: float = 1e10
+    """Give up when the regulariser exceeds this."""
+    delta0: float = 2.0
+    """Tassa schedule: minimal factor of change of mu."""
+    paper_increase: float = 1.1
+    """Paper schedule: factor on a failed backward pass or line search."""
+    paper_decrease: float = 0.09
+    """Paper schedule: factor on an accepted step."""
+    keep_history: bool = False
+    """Keep the accepted trajectories of every iteration in the result."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajOptResult:
+    """Output of ``ilqg`` and ``idg``."""
+
+    xs: np.ndarray
+    """Final states [T+1, dX]."""
+    us: np.ndarray
+    """Final controls [T, dU]."""
+    vs: np.ndarray | None
+    """Final disturbances [T, dV] (fixed input for ilqg, the maximiser's for idg), or None."""
+    K: np.ndarray
+    """u feedback gains [T, dU, dX] around (xs, us): u = us_t + K_t (x - xs_t)."""
+    Kv: np.ndarray | None
+    """v feedback gains [T, dV, dX] (idg), or None."""
+    backward: LQRResult | GameResult | None
+    """The last successful backward pass (its k / ku, kv are the last feedforward terms)."""
+    cost: np.ndarray
+    """J after each iteration [iterations + 1] (index 0: the initial trajectory)."""
+    iterations: int
+    """Iterations run."""
+    accepted: int
+    """Iterations whose line search accepted a step."""
+    mu: np.ndarray
+    """Regulariser used by the accepted backward pass of each iteration [iterations]."""
+    alpha: np.ndarray
+    """Accepted step size per iteration [iterations] (0 where the line search failed)."""
+    backward_failures: int
+    """Backward passes rejected (not PD / no saddle) over the run."""
+    converged: bool
+    """A stopping tolerance was met."""
+    reason: str
+    """Why the iteration stopped."""
+    saddle: np.ndarray | None = None
+    """idg: [T] bool, the saddle condition (Q_uu > 0, Q_vv < 0) of the unregularised backward
+    pass at the final trajectory; all True means a local saddle point of the game, any False
+    that the adversary's local problem is unbounded there (gamma below critical). None for ilqg."""
+    history: tuple[tuple[np.ndarray, np.ndarray, np.ndarray | None], ...] = ()
+    """(xs, us, vs) after each iteration, index 0 the initial one (``keep_history``)."""
+
+
+def rollout(
+    model: Model,
+    x0: np.ndarray,
+    us: np.ndarray,
+    vs: np.ndarray | None = None,
+) -> np.ndarray:
+    """Open-loop states [T+1, dX] of the model from x0 under us [T, dU] (and vs [T, dV])."""
+    T = us.shape[0]
+    xs = np.empty((T + 1, np.asarray(x0).shape[-1]))
+    xs[0] = x0
+    for t in range(T):
+        xs[t + 1] = model.step(xs[t], us[t], None if vs is None else vs[t])
+    return xs
+
+
+class _Schedule:
+    """Regulariser mu with the Tassa or paper update (module docstring)."""
+
+    def __init__(self, cfg: TrajOptConfig):
+        self.cfg = cfg
+        self.mu = cfg.mu_init
+        self.delta = 1.0
+
+    def increase(self) -> None:
+        c = self.cfg
+        if c.schedule == "tassa":
+            self.delta = max(c.delta0, self.delta * c.delta0)
+            self.mu = max(c.mu_min, self.mu * self.delta)
+        else:
+            self.mu = max(c.mu_min, self.mu * c.paper_increase)
+
+    def decrease(self) -> None:
+        c = self.cfg
+        if c.schedule == "tassa":
+            self.delta = min(1.0 / c.delta0, self.delta / c.delta0)
+            self.mu = self.mu * self.delta if self.mu * self.delta > c.mu_min else 0.0
+        else:
+            self.mu = max(c.mu_min, self.mu * c.paper_decrease)
+
+
+def _expand(model, cost, xs, us, vs, game):
+    """Delta-coordinate LQ problem around a trajectory: (Fm, Cm, cv, final derivatives)."""
+    fx, fu, fv = model.linearize(xs[:-1], us, vs)
+    run, fin = cost(xs, us, vs)
+    if not game:
+        run = run.minimiser()
+    Fm = np.concatenate([fx, fu] + ([fv] if game else []), axis=-1)
+    top = np.concatenate([run.lxx, np.swapaxes(run.lux, -1, -2)], axis=-1)
+    Cm = np.concatenate([top, np.concatenate([run.lux, run.luu], axis=-1)], axis=-2)
+    cv = np.concatenate([run.lx, run.lu], axis=-1)
+    return Fm, Cm, cv, fin
+
+
+def _optimise(
+    model: Model,
+    cost: TrajectoryCost,
+    x0: np.ndarray,
+    us0: np.ndarray,
+    vs0: np.ndarray | None,
+    game: bool,
+    config: TrajOptConfig,
+) -> TrajOptResult:
+    cfg = config
+    if cfg.schedule not in ("tassa", "paper"):
+        raise ValueError(f"unknown schedule {cfg.schedule!r}")
+    x0 = np.asarray(x0, dtype=float)
+    us = np.array(us0, dtype=float)
+    vs = None if vs0 is None else np.array(vs0, dtype=float)
+    T, dU = us.shape
+    dX = x0.shape[0]
+    dV = 0 if vs is None else vs.shape[1]
+    xs = rollout(model, x0, us, vs)
+    J = float(cost.total(xs, us, vs))
+    if not np.isfinite(J):
+        raise ValueError("the initial trajectory has a non-finite cost")
+    sched = _Schedule(cfg)
+    costs, mus, alphas = [J], [], []
+    history = [(xs, us, vs)] if cfg.keep_history else []
+    backward: LQRResult | GameResult | None = None
+    failures = accepted = 0
+    converged, reason = False, "max_iter reached"
+    it = 0
+    need_derivatives = True
+
+    while it < cfg.max_iter:
+        if need_derivatives:
+            Fm, Cm, cv, fin = _expand(model, cost, xs, us, vs, game)
+            need_derivatives = False
+        zero_fv = np.zeros((T, dX))
+        # Backward pass, raising mu until it succeeds.
+        while True:
+            if game:
+                bw = game_backward(Fm, zero_fv, Cm, cv, dU, mu_u=sched.mu, mu_v=sched.mu,
+                                   Vxx_final=fin.lxx, Vx_final=fin.lx)
+                ok = bool(bw.bounded_all)
+            else:
+                bw = lqr_backward(Fm, zero_fv, Cm, cv, reg=sched.mu, Vxx_final=fin.lxx,
+                                  Vx_final=fin.lx)
+                ok = bool(bw.pd_ok)
+            if ok:
+                break
+            failures += 1
+            sched.increase()
+            if sched.mu > cfg.mu_max:
+                break
+        if sched.mu > cfg.mu_max:
+            reason = "regulariser exceeded mu_max in the backward pass"
+            break
+        it += 1
+        backward = bw
+        if game:
+            Ku, ku, Kv, kv = bw.Ku, bw.ku, bw.Kv, bw.kv
+            kk = np.concatenate([ku, kv], axis=-1)
+            ww = np.concatenate([us, vs], axis=-1)
+        else:
+            Ku, ku, Kv, kv = bw.K, bw.k, None, None
+            kk, ww = ku, us
+        gnorm = float(np.mean(np.max(np.abs(kk) / (np.abs(ww) + 1.0), axis=-1)))
+        if gnorm < cfg.tol_grad:
+            mus.append(sched.mu)
+            alphas.append(0.0)
+            costs.append(J)
+            if cfg.keep_history:
+                history.append((xs, us, vs))
+            converged, reason = True, "feedforward below tol_grad"
+            break
+        dV0, dV1 = bw.dV.sum(axis=0)
+        # Forward pass with backtracking line search.
+        step_taken = 0.0
+        for alpha in cfg.alphas:
+            xn = np.empty_like(xs)
+            un = np.empty_like(us)
+            vn = None if vs is None else np.empty_like(vs)
+            xn[0] = x0
+            for t in range(T):
+                dx = xn[t] - xs[t]
+                un[t] = us[t] + alpha * ku[t] + Ku[t] @ dx
+                if game:
+                    vn[t] = vs[t] + alpha * kv[t] + Kv[t] @ dx
+                elif vs is not None:
+                    vn[t] = vs[t]
+                xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
+            Jn = float(cost.total(xn, un, vn))
+            if not np.isfinite(Jn):
+                continue
+            expected = alpha * dV0 + alpha**2 * dV1
+            actual = Jn - J
+            tiny = 1e-12 * (1.0 + abs(J))
+            if abs(expected) > tiny:
+                ok = actual / expected > cfg.c_accept
+            else:
+                ok = game or actual <= tiny
+            if ok:
+                step_taken = float(alpha)
+                break
+        mus.append(sched.mu)
+        alphas.append(step_taken)
+        if step_taken > 0.0:
+            accepted += 1
+            change = Jn - J
+            xs, us, vs, J = xn, un, vn, Jn
+            need_derivatives = True
+            sched.decrease()
+            costs.append(J)
+            if cfg.keep_history:
+                history.append((xs, us, vs))
+            if abs(change) < cfg.tol_rel * abs(J):
+                converged, reason = True, "relative change of J below tol_rel"
+                break
+        else:
+            costs.append(J)
+            if cfg.keep_history:
+                history.append((xs, us, vs))
+            sched.increase()
+            if sched.mu > cfg.mu_max:
+                reason = "regulariser exceeded mu_max in the line search"
+                break
+
+    saddle = None
+    if game:
+        Fm, Cm, cv, fin = _expand(model, cost, xs, us, vs, game)
+        plain = game_backward(Fm, np.zeros((T, dX)), Cm, cv, dU, Vxx_final=fin.lxx,
+                              Vx_final=fin.lx)
+        saddle = plain.bounded
+    if backward is None:
+        K = np.zeros((T, dU, dX))
+        Kv_out = np.zeros((T, dV, dX)) if game else None
+    else:
+        K = backward.Ku if game else backward.K
+        Kv_out = backward.Kv if game else None
+    return TrajOptResult(
+        xs=xs, us=us, vs=vs, K=K, Kv=Kv_out, backward=backward, cost=np.array(costs),
+        iterations=it, accepted=accepted, mu=np.array(mus), alpha=np.array(alphas),
+        backward_failures=failures, converged=converged, reason=reason, saddle=saddle,
+        history=tuple(history),
+    )
+
+
+def ilqg(
+    model: Model,
+    cost: TrajectoryCost,
+    x0: np.ndarray,
+    us0: np.ndarray,
+    vs: np.ndarray | None = None,
+    config: TrajOptConfig = TrajOptConfig(),
+) -> TrajOptResult:
+    """iLQG (Tassa et al. 2012) from the initial controls us0 [T, dU].
+
+    Args:
+      model: dynamics and Jacobians. cost: running + final cost (its v terms, if any, see vs).
+      x0: initial state [dX]. us0: initial controls [T, dU].
+      vs: a fixed disturbance schedule [T, dV] fed to the model (not optimised), or None.
+      config: TrajOptConfig.
+    """
+    return _optimise(model, cost, x0, us0, vs, False, config)
+
+
+def idg(
+    model: Model,
+    cost: TrajectoryCost,
+    x0: np.ndarray,
+    us0: np.ndarray,
+    vs0: np.ndarray,
+    config: TrajOptConfig = TrajOptConfig(schedule="paper"),
+) -> TrajOptResult:
+    """Minimax iterative dynamic game: u minimises and v maximises the cost (module docstring).
+
+    Args:
+      model: dynamics and Jacobians with a disturbance input.
+      cost: running + final cost whose running part includes the disturbance penalty
+        (e.g. ``DisturbancePenalty(gamma)``); the v player maximises it.
+      x0: initial state [dX]. us0, vs0: initial schedules [T, dU], [T, dV]
+        (``initial_disturbance`` gives the paper's).
+      config: TrajOptConfig (default: the paper's schedule).
+    """
+    return _optimise(model, cost, x0, us0, np.asarray(vs0, dtype=float), True, config)

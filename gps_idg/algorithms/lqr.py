@@ -1,0 +1,428 @@
+"""Time-varying LQR in GPS notation: backward pass, Gaussian forward pass, KL between controllers.
+
+Notation (every array may lead with any batch axes ``...``, e.g. [M conditions] or [gammas]):
+
+=====================  ==========================  =============================================
+symbol                 shape                       meaning
+=====================  ==========================  =============================================
+T, dX, dU, dXU         ints                        steps, state size, control size, dX + dU
+xu_t = [x_t; u_t]      [..., T, dXU]               state-action vector (absolute coordinates)
+Fm, fv                 [..., T, dX, dXU], [..., T, dX]
+                                                   dynamics  x_{t+1} = Fm_t xu_t + fv_t (+ w_t)
+dyn_covar              [..., T, dX, dX]            covariance of w_t
+Cm, cv                 [..., T, dXU, dXU], [..., T, dXU]
+                                                   cost  0.5 xu_t' Cm_t xu_t + xu_t' cv_t (+ const)
+Vxx, Vx, Vc            [..., T+1, dX, dX], [..., T+1, dX], [..., T+1]
+                                                   value V_t(x) = 0.5 x' Vxx_t x + x' Vx_t + Vc_t;
+                                                   index T is the terminal value (zero by default)
+Qtt, Qt                [..., T, dXU, dXU], [..., T, dXU]
+                                                   Q_t(xu) = 0.5 xu' Qtt_t xu + xu' Qt_t + const
+K, k                   [..., T, dU, dX], [..., T, dU]
+                                                   controller mean u_t = K_t x_t + k_t
+pol_covar              [..., T, dU, dU]            controller covariance (= inverse of Q_uu in the
+                                                   maximum-entropy / KL-constrained C-step)
+mu, sigma              [..., T, dXU], [..., T, dXU, dXU]
+                                                   Gaussian state-action marginals
+=====================  ==========================  =============================================
+
+Backward recursion (``lqr_backward``), from V_T given (zero unless ``Vxx_final``/``Vx_final``)::
+
+    Qtt_t = Cm_t + Fm_t' Vxx_{t+1} Fm_t
+    Qt_t  = cv_t + Fm_t' (Vx_{t+1} + Vxx_{t+1} fv_t)
+    Quu~  = Q_uu + reg I                                  (regularised; Cholesky checks it is PD)
+    K_t = -Quu~^-1 Q_ux,   k_t = -Quu~^-1 Q_u
+    Vxx_t = Q_xx + K' Q_uu K + K' Q_ux + Q_xu K           (value of the gain actually returned;
+    Vx_t  = Q_x  + K' Q_uu k + K' Q_u  + Q_xu k            equals Q_xx - Q_xu Q_uu^-1 Q_ux and
+    Vc_t  = Vc_{t+1} + fv' Vx_{t+1} + 0.5 fv' Vxx_{t+1} fv Q_x - Q_xu Q_uu^-1 Q_u when reg = 0)
+            + 0.5 k' Q_uu k + k' Q_u
+
+All blocks use the unregularised Q_uu except the gain solve, as in Tassa et al. (2012), so
+Vxx/Vx are the exact quadratic value of the controller returned. ``dV[..., t] = [k' Q_u,
+0.5 k' Q_uu k]`` gives the expected cost change of a step alpha as alpha dV0 + alpha^2 dV1.
+
+The forward pass (``forward_gaussian``) and the KL (``traj_kl``) follow GPS's
+``forward`` and ``traj_distr_kl``; see their docstrings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "LQRResult",
+    "LinearGaussianGains",
+    "lqr_backward",
+    "forward_gaussian",
+    "traj_kl",
+    "traj_kl_closed_form",
+    "sym",
+]
+
+
+def sym(a: np.ndarray) -> np.ndarray:
+    """Symmetric part 0.5 (a + a') over the last two axes."""
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearGaussianGains:
+    """A linear-Gaussian controller u ~ N(K x + k, pol_covar), given by covariance or precision.
+
+    Exactly one of ``pol_covar`` and ``inv_pol_covar`` needs to be given; ``traj_kl`` accepts this,
+    an ``LQRResult``, a policy object with the same attributes, or a plain ``(K, k, pol_covar)``.
+    """
+
+    K: np.ndarray
+    """Feedback gains [..., T, dU, dX]."""
+    k: np.ndarray
+    """Feedforward terms [..., T, dU]."""
+    pol_covar: np.ndarray | None = None
+    """Action covariance [..., T, dU, dU], or None when ``inv_pol_covar`` is given."""
+    inv_pol_covar: np.ndarray | None = None
+    """Action precision [..., T, dU, dU], or None when ``pol_covar`` is given."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LQRResult:
+    """Output of ``lqr_backward``. Shapes as in the module notation block.
+
+    ``pol_covar`` (inverse of the regularised Q_uu) and ``chol_pol_covar`` (its lower Cholesky
+    factor) are computed on first access, batched over all steps.
+    """
+
+    K: np.ndarray
+    """Feedback gains [..., T, dU, dX]."""
+    k: np.ndarray
+    """Feedforward terms [..., T, dU]."""
+    Vxx: np.ndarray
+    """Value Hessians [..., T+1, dX, dX] (index T: terminal value)."""
+    Vx: np.ndarray
+    """Value gradients [..., T+1, dX]."""
+    Vc: np.ndarray
+    """Value constants [..., T+1] (absent cost constants excluded)."""
+    Qtt: np.ndarray
+    """Q-function Hessians [..., T, dXU, dXU] (unregularised)."""
+    Qt: np.ndarray
+    """Q-function gradients [..., T, dXU]."""
+    Quu: np.ndarray
+    """Regularised Q_uu + reg I [..., T, dU, dU] (= inv_pol_covar), the matrix the gains solve with."""
+    Quu_chol: np.ndarray
+    """Lower Cholesky factor of ``Quu`` [..., T, dU, dU] (identity where ``pd`` is False)."""
+    dV: np.ndarray
+    """Expected-change coefficients [..., T, 2]: [k' Q_u, 0.5 k' Q_uu k] per step."""
+    pd: np.ndarray
+    """[..., T] bool: regularised Q_uu positive definite at that step."""
+    reg: float
+    """The control-space regulariser added to Q_uu."""
+
+    @property
+    def pd_ok(self) -> np.ndarray:
+        """[...] bool: Q_uu positive definite at every step (the result is a valid solution)."""
+        return np.all(self.pd, axis=-1)
+
+    @property
+    def inv_pol_covar(self) -> np.ndarray:
+        """Alias of ``Quu`` [..., T, dU, dU], GPS's name for the controller precision."""
+        return self.Quu
+
+    @functools.cached_property
+    def pol_covar(self) -> np.ndarray:
+        """Inverse of the regularised Q_uu [..., T, dU, dU]."""
+        eye = np.broadcast_to(np.eye(self.Quu.shape[-1]), self.Quu.shape)
+        linv = np.linalg.solve(self.Quu_chol, eye)
+        return np.swapaxes(linv, -1, -2) @ linv
+
+    @functools.cached_property
+    def chol_pol_covar(self) -> np.ndarray:
+        """Lower Cholesky factor of ``pol_covar`` [..., T, dU, dU]."""
+        return np.linalg.cholesky(sym(self.pol_covar))
+
+    @property
+    def expected_reduction(self) -> np.ndarray:
+        """[..., 2] sums of ``dV`` over time."""
+        return self.dV.sum(axis=-2)
+
+
+def _safe_cholesky(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched lower Cholesky of a [B, n, n]; returns (L, ok [B]). Failing entries get L = I."""
+    try:
+        return np.linalg.cholesky(a), np.ones(a.shape[0], dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
+    ok = np.zeros(a.shape[0], dtype=bool)
+    chol = np.broadcast_to(np.eye(a.shape[-1]), a.shape).copy()
+    for i in range(a.shape[0]):  # only reached on failure; per-entry to find which ones failed
+        try:
+            chol[i] = np.linalg.cholesky(a[i])
+            ok[i] = True
+        except np.linalg.LinAlgError:
+            ok[i] = False
+    return chol, ok
+
+
+def _cho_solve(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve (L L') x = rhs for batched lower L [B, n, n] and rhs [B, n, m]."""
+    return np.linalg.solve(np.swapaxes(chol, -1, -2), np.linalg.solve(chol, rhs))
+
+
+def lqr_backward(
+    Fm: np.ndarray,
+    fv: np.ndarray,
+    Cm: np.ndarray,
+    cv: np.ndarray,
+    *,
+    reg: float = 0.0,
+    Vxx_final: np.ndarray | None = None,
+    Vx_final: np.ndarray | None = None,
+) -> LQRResult:
+    """Finite-horizon time-varying LQR backward pass (see the module notation block).
+
+    Args:
+      Fm: dynamics matrices [..., T, dX, dXU].
+      fv: dynamics offsets [..., T, dX].
+      Cm: cost Hessians [..., T, dXU, dXU] (symmetrised here).
+      cv: cost gradients [..., T, dXU].
+      reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
+      Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
+      Vx_final: terminal value gradient [..., dX] (default zero).
+
+    Returns:
+      LQRResult. Where Q_uu + reg I is not positive definite at some step, ``pd`` is False there,
+      that step's gains are set to zero (its value is then that of u = 0, so the pass runs on
+      with finite numbers), ``Quu``/``Quu_chol`` hold the identity there, and ``pd_ok`` is False
+      for that batch entry: its gains are not a solution. Nothing is raised.
+    """
+    Fm = np.asarray(Fm, dtype=float)
+    fv = np.asarray(fv, dtype=float)
+    Cm = np.asarray(Cm, dtype=float)
+    cv = np.asarray(cv, dtype=float)
+    *lead, T, dX, dXU = Fm.shape
+    dU = dXU - dX
+    if dU <= 0:
+        raise ValueError(f"Fm must be [..., T, dX, dX+dU] with dU > 0, got {Fm.shape}")
+    lead = tuple(lead)
+    lead = np.broadcast_shapes(lead, fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
+    if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, dXU, dXU) or cv.shape[-2:] != (T, dXU):
+        raise ValueError(
+            f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
+        )
+    B = int(np.prod(lead, dtype=int))
+
+    def flat(a, tail):
+        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
+
+    Fm_b = flat(Fm, (T, dX, dXU))
+    fv_b = flat(fv, (T, dX))
+    Cm_b = flat(sym(Cm), (T, dXU, dXU))
+    cv_b = flat(cv, (T, dXU))
+
+    Vxx = np.zeros((B, T + 1, dX, dX))
+    Vx = np.zeros((B, T + 1, dX))
+    Vc = np.zeros((B, T + 1))
+    if Vxx_final is not None:
+        Vxx[:, T] = flat(sym(np.asarray(Vxx_final, dtype=float)), (dX, dX))
+    if Vx_final is not None:
+        Vx[:, T] = flat(np.asarray(Vx_final, dtype=float), (dX,))
+    Qtt = np.empty((B, T, dXU, dXU))
+    Qt = np.empty((B, T, dXU))
+    K = np.empty((B, T, dU, dX))
+    k = np.empty((B, T, dU))
+    Quu_reg = np.empty((B, T, dU, dU))
+    chol = np.empty((B, T, dU, dU))
+    dV = np.empty((B, T, 2))
+    pd = np.empty((B, T), dtype=bool)
+    eye_reg = reg * np.eye(dU)
+    ix, iu = slice(None, dX), slice(dX, None)
+
+    for t in range(T - 1, -1, -1):
+        F = Fm_b[:, t]
+        Ft = np.swapaxes(F, -1, -2)
+        Vxx_n = Vxx[:, t + 1]
+        Vx_n = Vx[:, t + 1]
+        f = fv_b[:, t]
+        Vf = Vx_n + (Vxx_n @ f[..., None])[..., 0]
+        Q2 = Cm_b[:, t] + Ft @ Vxx_n @ F
+        Q2 = 0.5 * (Q2 + np.swapaxes(Q2, -1, -2))
+        Q1 = cv_b[:, t] + (Ft @ Vf[..., None])[..., 0]
+        Qtt[:, t] = Q2
+        Qt[:, t] = Q1
+        Quu = Q2[:, iu, iu]
+        Qux = Q2[:, iu, ix]
+        Qu = Q1[:, iu]
+        Qr = Quu + eye_reg if reg else Quu
+        L, ok = _safe_cholesky(Qr)
+        if not ok.all():
+            Qr = np.where(ok[:, None, None], Qr, np.eye(dU))
+        pd[:, t] = ok
+        Quu_reg[:, t] = Qr
+        chol[:, t] = L
+        rhs = np.concatenate([Qux, Qu[..., None]], axis=-1)
+        sol = -np.linalg.solve(Qr, rhs)
+        if not ok.all():
+            sol[~ok] = 0.0
+        Kt = sol[..., :dX]
+        kt = sol[..., dX]
+        K[:, t] = Kt
+        k[:, t] = kt
+        Qxu = Q2[:, ix, iu]
+        Kt_T = np.swapaxes(Kt, -1, -2)
+        Quu_k = (Quu @ kt[..., None])[..., 0]
+        if reg or not ok.all():
+            QuuK = Quu @ Kt
+            V2 = Q2[:, ix, ix] + Kt_T @ QuuK + Kt_T @ Qux + Qxu @ Kt
+            V1 = Q1[:, ix] + (Kt_T @ (Quu_k + Qu)[..., None])[..., 0] + (Qxu @ kt[..., None])[..., 0]
+        else:  # exact minimiser: the K' Q_uu K and K' Q_ux terms cancel
+            V2 = Q2[:, ix, ix] + Qxu @ Kt
+            V1 = Q1[:, ix] + (Qxu @ kt[..., None])[..., 0]
+        Vxx[:, t] = 0.5 * (V2 + np.swapaxes(V2, -1, -2))
+        Vx[:, t] = V1
+        d0 = np.einsum("bi,bi->b", kt, Qu)
+        d1 = 0.5 * np.einsum("bi,bi->b", kt, Quu_k)
+        dV[:, t, 0] = d0
+        dV[:, t, 1] = d1
+        Vc[:, t] = Vc[:, t + 1] + np.einsum("bi,bi->b", f, Vx_n + 0.5 * (Vxx_n @ f[..., None])[..., 0]) + d0 + d1
+
+    def unflat(a):
+        return a.reshape(lead + a.shape[1:])
+
+    return LQRResult(
+        K=unflat(K), k=unflat(k), Vxx=unflat(Vxx), Vx=unflat(Vx), Vc=unflat(Vc),
+        Qtt=unflat(Qtt), Qt=unflat(Qt), Quu=unflat(Quu_reg), Quu_chol=unflat(chol),
+        dV=unflat(dV), pd=unflat(pd), reg=float(reg),
+    )
+
+
+def forward_gaussian(
+    K: np.ndarray,
+    k: np.ndarray,
+    pol_covar: np.ndarray,
+    Fm: np.ndarray,
+    fv: np.ndarray,
+    dyn_covar: np.ndarray,
+    x0mu: np.ndarray,
+    x0sigma: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Propagate Gaussian state-action marginals of x' = Fm [x; u] + fv + w, u ~ N(Kx + k, S).
+
+    Args:
+      K, k, pol_covar: controller [..., T, dU, dX], [..., T, dU], [..., T, dU, dU].
+      Fm, fv, dyn_covar: dynamics [..., T, dX, dXU], [..., T, dX], [..., T, dX, dX]
+        (the last step's entries are not used).
+      x0mu, x0sigma: initial state mean [..., dX] and covariance [..., dX, dX].
+
+    Returns:
+      (mu [..., T, dXU], sigma [..., T, dXU, dXU]) with, at each t,
+      mu_t = [m; K m + k], sigma_t = [[S, S K'], [K S, K S K' + pol_covar]] for the state
+      marginal N(m, S), and m_{t+1} = Fm mu_t + fv, S_{t+1} = Fm sigma_t Fm' + dyn_covar_t.
+    """
+    K, k, pol_covar, Fm, fv, dyn_covar, x0mu, x0sigma = (
+        np.asarray(a, dtype=float) for a in (K, k, pol_covar, Fm, fv, dyn_covar, x0mu, x0sigma)
+    )
+    T, dU, dX = K.shape[-3:]
+    lead = np.broadcast_shapes(
+        K.shape[:-3], k.shape[:-2], pol_covar.shape[:-3], Fm.shape[:-3], fv.shape[:-2],
+        dyn_covar.shape[:-3], x0mu.shape[:-1], x0sigma.shape[:-2],
+    )
+    dXU = dX + dU
+    mu = np.empty(lead + (T, dXU))
+    sigma = np.empty(lead + (T, dXU, dXU))
+    m = np.broadcast_to(x0mu, lead + (dX,))
+    S = np.broadcast_to(x0sigma, lead + (dX, dX))
+    for t in range(T):
+        Kt = K[..., t, :, :]
+        SKt = S @ np.swapaxes(Kt, -1, -2)
+        mu[..., t, :dX] = m
+        mu[..., t, dX:] = (Kt @ m[..., None])[..., 0] + k[..., t, :]
+        sigma[..., t, :dX, :dX] = S
+        sigma[..., t, :dX, dX:] = SKt
+        sigma[..., t, dX:, :dX] = np.swapaxes(SKt, -1, -2)
+        sigma[..., t, dX:, dX:] = Kt @ SKt + pol_covar[..., t, :, :]
+        if t < T - 1:
+            F = Fm[..., t, :, :]
+            m = (F @ mu[..., t, :, None])[..., 0] + fv[..., t, :]
+            S = sym(F @ sigma[..., t, :, :] @ np.swapaxes(F, -1, -2) + dyn_covar[..., t, :, :])
+    return mu, sigma
+
+
+def _unpack_controller(c: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(K, k, precision, chol of covariance or None, logdet of covariance) of a controller."""
+    if isinstance(c, tuple):
+        K, k, cov = c
+        prec = None
+    else:
+        K, k = c.K, c.k
+        prec = getattr(c, "inv_pol_covar", None)
+        cov = None if prec is not None else c.pol_covar
+    K = np.asarray(K, dtype=float)
+    k = np.asarray(k, dtype=float)
+    if prec is not None:
+        prec = sym(np.asarray(prec, dtype=float))
+        L = np.linalg.cholesky(prec)
+        logdet_cov = -2.0 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(-1)
+    else:
+        cov = sym(np.asarray(cov, dtype=float))
+        L = np.linalg.cholesky(cov)
+        logdet_cov = 2.0 * np.log(np.diagonal(L, axis1=-2, axis2=-1)).sum(-1)
+        eye = np.broadcast_to(np.eye(cov.shape[-1]), cov.shape)
+        linv = np.linalg.solve(L, eye)
+        prec = np.swapaxes(linv, -1, -2) @ linv
+    return K, k, prec, logdet_cov
+
+
+def _expected_loglik(K, k, prec, logdet_cov, mu, sigma):
+    """E_{[x;u] ~ N(mu, sigma)} [log N(u; K x + k, cov)] + 0.5 dU log(2 pi), batched [..., T]."""
+    dU, dX = K.shape[-2:]
+    A = np.concatenate([-K, np.broadcast_to(np.eye(dU), K.shape[:-1] + (dU,))], axis=-1)
+    r = (A @ mu[..., None])[..., 0] - k
+    ASA = A @ sigma @ np.swapaxes(A, -1, -2)
+    quad = np.einsum("...i,...ij,...j->...", r, prec, r) + np.einsum("...ij,...ji->...", prec, ASA)
+    return -0.5 * quad - 0.5 * logdet_cov
+
+
+def traj_kl(new: Any, prev: Any, mu: np.ndarray, sigma: np.ndarray, *, clip: bool = True) -> np.ndarray:
+    """Per-step KL divergence between two linear-Gaussian controllers under given marginals.
+
+    kl_t = E_{[x;u] ~ N(mu_t, sigma_t)} [log p_new(u | x) - log p_prev(u | x)], GPS's
+    ``traj_distr_kl``. When (mu, sigma) are the new controller's own marginals (from
+    ``forward_gaussian``) this is E_x KL(p_new(.|x) || p_prev(.|x)) >= 0 exactly, the
+    per-step term of KL(p_new(tau) || p_prev(tau)) under shared dynamics.
+
+    Args:
+      new, prev: controllers: ``(K, k, pol_covar)`` tuples, or objects with ``K``, ``k`` and
+        ``inv_pol_covar`` (used if present and not None) or ``pol_covar`` (LQRResult,
+        LinearGaussianGains, policy objects). Shapes [..., T, dU, dX], [..., T, dU], [..., T, dU, dU].
+      mu, sigma: state-action marginals [..., T, dXU], [..., T, dXU, dXU].
+      clip: clip negative values (rounding) at zero, as GPS does.
+
+    Returns:
+      kl [..., T].
+    """
+    mu = np.asarray(mu, dtype=float)
+    sigma = np.asarray(sigma, dtype=float)
+    Kn, kn, Pn, ldn = _unpack_controller(new)
+    Kp, kp, Pp, ldp = _unpack_controller(prev)
+    kl = _expected_loglik(Kn, kn, Pn, ldn, mu, sigma) - _expected_loglik(Kp, kp, Pp, ldp, mu, sigma)
+    return np.maximum(kl, 0.0) if clip else kl
+
+
+def traj_kl_closed_form(new: Any, prev: Any, x_mu: np.ndarray, x_sigma: np.ndarray) -> np.ndarray:
+    """E_{x ~ N(x_mu, x_sigma)} KL(N(K_n x + k_n, S_n) || N(K_p x + k_p, S_p)) per step [..., T].
+
+    0.5 [tr(P_p S_n) - dU + logdet S_p - logdet S_n + E (dK x + dk)' P_p (dK x + dk)] with
+    dK = K_n - K_p, dk = k_n - k_p, P_p = S_p^-1; x_mu [..., T, dX], x_sigma [..., T, dX, dX].
+    A second, independent formula for ``traj_kl`` (equal when the marginals are the new
+    controller's own).
+    """
+    Kn, kn, Pn, ldn = _unpack_controller(new)
+    Kp, kp, Pp, ldp = _unpack_controller(prev)
+    dU = Kn.shape[-2]
+    Sn = np.linalg.inv(Pn)
+    dK = Kn - Kp
+    dm = (dK @ np.asarray(x_mu)[..., None])[..., 0] + (kn - kp)
+    quad = np.einsum("...i,...ij,...j->...", dm, Pp, dm)
+    quad = quad + np.einsum("...ij,...ji->...", Pp, dK @ x_sigma @ np.swapaxes(dK, -1, -2))
+    return 0.5 * (np.einsum("...ij,...ji->...", Pp, Sn) - dU + ldp - ldn + quad)

@@ -1,0 +1,158 @@
+"""An experiment: its config tree and the stages `python -m gps_idg.run` runs in order.
+
+Stages (each present when its config section is set):
+
+1. `gps`: train local controllers (traj_opt) or a network policy (mdgps) with GPS;
+2. `robustness`: hold the trained policy fixed and sweep gamma with a trained adversary;
+
+The results of every stage go into `results.json` under the stage's name (keys documented in
+`docs/results.md`), and a short `summary`. Wall times are kept out of `results.json` (so two runs
+with the same seed give identical files) and written to `timings.json` and TensorBoard.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gps_idg import checkpoint
+from gps_idg.config import require, to_text_table
+from gps_idg.algorithms.gps import GPS, GPSConfig
+from gps_idg.algorithms.robustness import RobustnessConfig, run_sweep
+from gps_idg.tasks import TaskConfig
+
+__all__ = ["ExperimentConfig", "run_experiment", "train_gps"]
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The whole configuration of one experiment (`experiments/<name>/config.py: CONFIG`)."""
+
+    name: str
+    """Experiment name (the run directory's prefix)."""
+    task: TaskConfig = TaskConfig()
+    """Environment, conditions, horizon and cost."""
+    gps: GPSConfig | None = None
+    """The GPS stage, or None to skip it."""
+    robustness: RobustnessConfig | None = None
+    """The gamma sweep against the trained (or loaded) policy, or None."""
+    seed: int = 0
+    """Seed of every random draw of the run."""
+    workers: int = 1
+    """Worker processes for independent work (the gammas of a sweep); results do not depend on it."""
+
+    def __post_init__(self) -> None:
+        require(bool(self.name), "name", "must not be empty")
+        require(self.workers >= 1, "workers", f"must be >= 1, got {self.workers}")
+        require(self.gps is not None or self.robustness is not None,
+                "gps", "an experiment needs at least one stage (gps or robustness)")
+
+
+def _progress(total: int, desc: str, enabled: bool, initial: int = 0):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, initial=initial, dynamic_ncols=True, leave=True)
+
+
+def train_gps(config: ExperimentConfig, run_dir: Path, monitor: Any, resume: bool, progress: bool,
+              results: dict, timings: dict) -> Any:
+    """The GPS stage with a checkpoint after every iteration; returns the trained `GPS`."""
+    gps = GPS(config.gps, config.task, config.seed, monitor=monitor)
+    ck_path = run_dir / "checkpoint.pt"
+    if resume and ck_path.is_file():
+        state = checkpoint.load(ck_path)
+        if "gps" in state:
+            gps.load_state_dict(state["gps"])
+    bar = _progress(config.gps.iterations, f"{config.name} {config.gps.algorithm}", progress,
+                    initial=gps.iteration_index)
+    stage_times = timings.setdefault("gps", [])
+    while gps.iteration_index < config.gps.iterations:
+        tic = time.perf_counter()
+        record = gps.iteration()
+        stage_times.append(time.perf_counter() - tic)
+        results["gps"] = gps_results(gps)
+        checkpoint.save(ck_path, {"gps": gps.state_dict()})
+        # Continue from exactly what was written (array layouts included), so a resumed run
+        # reproduces an uninterrupted one bit for bit.
+        gps.load_state_dict(checkpoint.load(ck_path)["gps"])
+        checkpoint.atomic_write_json(run_dir / "results.json", results)
+        postfix = {"cost": f"{record['cost_mean']:.4g}"}
+        if "train_success" in record:
+            postfix["success"] = f"{np.mean(record['train_success']):.2f}"
+        bar.set_postfix(postfix)
+        bar.update(1)
+    bar.close()
+    results["gps"] = gps_results(gps)
+    return gps
+
+
+def gps_results(gps: Any) -> dict:
+    """The `gps` section of results.json: per-iteration records and the final metrics."""
+    history = gps.history
+    evaluated = [h for h in history if "train_success" in h]
+    final: dict[str, Any] = {}
+    if evaluated:
+        last = evaluated[-1]
+        final = {
+            "iteration": last["iteration"],
+            "train_success": last["train_success"],
+            "train_success_rate": float(np.mean(last["train_success"])),
+            "train_final_distance": last["train_final_distance"],
+            "train_cost": last["train_cost"],
+            "cost_mean": last["cost_mean"],
+        }
+        if "heldout_success" in last:
+            final["heldout_success"] = last["heldout_success"]
+            final["heldout_success_rate"] = float(np.mean(last["heldout_success"])) if last["heldout_success"] else None
+            final["heldout_final_distance"] = last["heldout_final_distance"]
+        first = [h["iteration"] for h in evaluated if all(h["train_success"])]
+        final["first_full_success_iteration"] = first[0] if first else None
+    return {"algorithm": gps.config.algorithm, "iterations": history, "final": final}
+
+
+def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool = False, progress: bool = True) -> dict:
+    """Run every stage of `config` into `run_dir`; returns the results dict (also results.json)."""
+    from gps_idg.monitor import Monitor
+
+    run_dir = Path(run_dir)
+    results_path = run_dir / "results.json"
+    results: dict[str, Any] = {"experiment": config.name, "seed": config.seed}
+    if resume and results_path.is_file():
+        import json
+
+        results = json.loads(results_path.read_text())
+    timings: dict[str, Any] = {}
+    monitor = Monitor(run_dir / "tb")
+    monitor.text("config", to_text_table(config))
+    try:
+        start = time.perf_counter()
+        gps = None
+        if config.gps is not None:
+            gps = train_gps(config, run_dir, monitor, resume, progress, results, timings)
+        if config.robustness is not None:
+            results["robustness"] = run_sweep(config, gps, run_dir, monitor, resume, progress, timings)
+        results["summary"] = summarise(results)
+        timings["total"] = time.perf_counter() - start
+        checkpoint.atomic_write_json(results_path, results)
+        checkpoint.atomic_write_json(run_dir / "timings.json", timings)
+    finally:
+        monitor.close()
+    return results
+
+
+def summarise(results: dict) -> dict:
+    """A few headline numbers of a run."""
+    out: dict[str, Any] = {}
+    final = results.get("gps", {}).get("final", {})
+    for key in ("train_success_rate", "heldout_success_rate", "first_full_success_iteration"):
+        if key in final:
+            out[f"gps_{key}"] = final[key]
+    rob = results.get("robustness")
+    if rob:
+        out["gamma_star"] = rob.get("gamma_star")
+        out["robustness_margin"] = rob.get("robustness_margin")
+    return out

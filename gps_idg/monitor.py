@@ -1,0 +1,153 @@
+"""TensorBoard logging with documented tag names.
+
+Every scalar tag the framework writes is listed in `TAGS` (a `{pattern: meaning}` table, `{m}`
+standing for a condition index and `{g}` for a gamma label); `docs/tensorboard.md` is generated from
+the same table by `python -m gps_idg.monitor`, and a test checks that every tag written by a run
+matches a documented pattern.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["TAGS", "Monitor", "tag_is_documented", "markdown_table"]
+
+TAGS: dict[str, str] = {
+    # Local controllers (per GPS iteration, x-axis: iteration).
+    "cost/condition_{m}": "mean true cost of the N samples of condition m (local controllers)",
+    "cost/mean": "mean over training conditions of cost/condition_{m}",
+    "cost/predicted_improvement_{m}": "C-step's predicted cost improvement on condition m",
+    "cost/actual_improvement_{m}": "actual cost improvement on condition m (previous to this iteration)",
+    # Global policy, run without noise.
+    "policy/cost_condition_{m}": "cost of the noiseless network-policy rollout on condition m",
+    "policy/cost_mean": "mean of policy/cost_condition_{m} over the training conditions",
+    "eval/train_success_rate": "fraction of training conditions where the evaluated controller succeeds",
+    "eval/train_final_distance": "mean final distance to the target (m) on the training conditions",
+    "eval/heldout_success_rate": "fraction of held-out conditions where the network policy succeeds",
+    "eval/heldout_final_distance": "mean final distance (m) on the held-out conditions",
+    "eval/final_distance_condition_{m}": "final distance (m) of the evaluated controller on condition m",
+    # C-step.
+    "cstep/kl_condition_{m}": "KL divergence of the new local controller from its reference, condition m",
+    "cstep/epsilon_condition_{m}": "KL bound kl_step * step_mult * T on condition m",
+    "cstep/eta_condition_{m}": "Lagrange multiplier eta found by the dual search, condition m",
+    "cstep/step_mult_condition_{m}": "step multiplier on condition m",
+    "cstep/dual_iterations": "mean dual-search iterations over conditions",
+    # Learned dynamics.
+    "dynamics/clusters": "mean GMM components used by the dynamics prior over conditions",
+    "dynamics/em_iterations": "mean EM iterations of the GMM fit over conditions",
+    "dynamics/log_likelihood": "mean per-point log-likelihood lower bound of the GMM fit",
+    "dynamics/prediction_error": "one-step mean squared prediction error of the fitted dynamics on this iteration's samples, before they were used for fitting",
+    # S-step.
+    "losses/policy": "final precision-weighted regression loss of the S-step",
+    "losses/policy_initial": "regression loss at the start of the S-step",
+    # Timing.
+    "time/sampling": "wall time (s) of sampling in this iteration",
+    "time/dynamics": "wall time (s) of the dynamics fit",
+    "time/cstep": "wall time (s) of the C-step",
+    "time/sstep": "wall time (s) of the S-step (and policy linearisation)",
+    "time/evaluation": "wall time (s) of the noiseless evaluation rollouts",
+    "time/iteration": "wall time (s) of the whole iteration",
+    # Robustness sweep (x-axis: index of gamma in the sweep, sorted increasing).
+    "robustness/adversary_objective": "adversary's optimal objective sum_t c - gamma g (mean over conditions)",
+    "robustness/policy_cost": "policy task cost under attack (mean over conditions)",
+    "robustness/success_rate": "policy success rate under attack",
+    "robustness/final_distance": "policy final distance (m) under attack",
+    "robustness/effort": "adversary's effort sum_t g(v_t) (mean over conditions)",
+    "robustness/log10_gamma": "log10 of the gamma at this sweep index",
+    "adversary_{g}/objective": "adversary objective per adversary iteration for gamma g",
+    "adversary_{g}/policy_cost": "policy cost under attack per adversary iteration for gamma g",
+    # Trajectory optimisation (iLQG / iDG), x-axis: solver iteration.
+    "trajopt_{g}/cost": "solver objective per iteration for one run (g names the run)",
+    "trajopt_{g}/regularisation": "regularisation mu per iteration for one run",
+}
+
+
+def _pattern(template: str) -> re.Pattern:
+    regex = re.escape(template).replace(re.escape("{m}"), r"\d+").replace(re.escape("{g}"), r"[\w.+-]+")
+    return re.compile(f"^{regex}$")
+
+
+_PATTERNS = [_pattern(t) for t in TAGS]
+
+
+def tag_is_documented(tag: str) -> bool:
+    """Whether `tag` matches one of the documented patterns in `TAGS`."""
+    return any(p.match(tag) for p in _PATTERNS)
+
+
+def markdown_table() -> str:
+    """The tag table as markdown."""
+    rows = ["| tag | meaning |", "|---|---|"]
+    rows += [f"| `{tag}` | {meaning} |" for tag, meaning in TAGS.items()]
+    return "\n".join(rows)
+
+
+class Monitor:
+    """A thin wrapper over `torch.utils.tensorboard.SummaryWriter` that refuses undocumented tags.
+
+    Args:
+      logdir: directory for the event files (the run directory's `tb/`); None disables writing.
+    """
+
+    def __init__(self, logdir: str | Path | None):
+        self._writer = None
+        if logdir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(log_dir=str(logdir))
+
+    def scalars(self, values: Mapping[str, Any], step: int) -> None:
+        """Write a dict of scalar tags at `step` (non-finite values are written as they are)."""
+        if self._writer is None:
+            return
+        for tag, value in values.items():
+            if not tag_is_documented(tag):
+                raise KeyError(f"undocumented TensorBoard tag {tag!r}: add it to gps_idg.monitor.TAGS")
+            self._writer.add_scalar(tag, float(value), step)
+
+    def text(self, tag: str, text: str, step: int = 0) -> None:
+        if self._writer is not None:
+            self._writer.add_text(tag, text, step)
+
+    def figure(self, tag: str, figure: Any, step: int = 0) -> None:
+        if self._writer is not None:
+            self._writer.add_figure(tag, figure, step, close=False)
+
+    def image(self, tag: str, image: np.ndarray, step: int = 0) -> None:
+        """An RGB uint8 image [H, W, 3]."""
+        if self._writer is not None:
+            self._writer.add_image(tag, image, step, dataformats="HWC")
+
+    def video(self, tag: str, frames: np.ndarray, step: int = 0, fps: int = 20) -> None:
+        """Frames uint8 [F, H, W, 3] (needs moviepy for TensorBoard video; skipped without it)."""
+        if self._writer is None:
+            return
+        try:
+            import moviepy  # noqa: F401
+        except ImportError:
+            return
+        video = np.transpose(frames, (0, 3, 1, 2))[None]
+        self._writer.add_video(tag, video, step, fps=fps)
+
+    def flush(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def _write_docs() -> None:
+    print("# TensorBoard tags\n")
+    print("Written by `gps_idg.monitor.Monitor`; `{m}` is a condition index, `{g}` a run label.\n")
+    print(markdown_table())
+
+
+if __name__ == "__main__":
+    _write_docs()

@@ -1,0 +1,320 @@
+"""The global policy of GPS: a Gaussian MLP trained by precision-weighted regression (the S-step).
+
+pi(u | x) = N(mu_theta(x), diag(var)), with mu_theta an MLP (ReLU hidden layers, linear output)
+on the normalised state (x - obs_mean) / obs_std.
+
+S-step (GPS's ``policy_opt`` update). Given, for every sample n and step t of every condition,
+the state x_nt, the local controller's mean action  u_nt = K_t x_nt + k_t  and its precision
+P_nt = inv(pol_covar_t), and optional weights w_nt:
+
+- weights are renormalised as GPS does: w <- w * (count / sum w), clipped at twice the median m
+  of the weights above 1e-2, then divided by m (all ones stay all ones);
+- the loss of a minibatch B is  (1 / (2 |B|)) sum_{b in B} (u_b - mu(x_b))' w_b P_b (u_b - mu(x_b)),
+  plus weight decay (Adam's L2 term, = GPS's 0.005 * sum ||theta||^2 / 2 on all parameters);
+- Adam, fixed learning rate, minibatches drawn from permutations of the data made by a
+  torch.Generator seeded from the given seed; a fresh optimiser per S-step (GPS kept Adam's
+  moments across S-steps; a fresh one keeps the checkpoint to the network's state_dict);
+  the gradients are written out by hand for this plain ReLU MLP (``minibatch_loss_and_grad``,
+  checked against autograd in the tests), 2.5x faster than autograd at this size;
+- observation normalisation: mean and std (floored at 1e-3) of the first S-step's states, kept
+  afterwards as buffers (part of ``state_dict``);
+- the variance in closed form, diagonal:  var = 1 / diag( (sum_nt P_nt + 2 count ent_reg I)
+  / sum_nt w_nt ), i.e. 1 / mean diag(P) for unit weights and no entropy regulariser.
+
+Shapes: states [..., dX], actions [..., dU], precisions [..., dU, dU]; any leading axes (e.g.
+[M, N, T]) are flattened for training. ``act`` and ``prob`` take and return float64 numpy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = [
+    "PolicyNetConfig",
+    "SStepConfig",
+    "SStepResult",
+    "GaussianMLPPolicy",
+    "normalise_weights",
+    "minibatch_loss_and_grad",
+]
+
+
+@dataclass(frozen=True)
+class PolicyNetConfig:
+    """Architecture and initial variance of the Gaussian MLP policy."""
+
+    hidden: tuple[int, ...] = (42, 42)
+    """Sizes of the hidden ReLU layers."""
+    init_var: float = 0.1
+    """Action variance before the first S-step (GPS's ``init_var``)."""
+    num_threads: int = 1
+    """torch intra-op threads in ``act`` and ``prob`` (restored afterwards; 0 leaves the setting
+    alone). One thread: 0.75 ms for 2000 states here; two threads on the shared 2-core machine:
+    65 ms."""
+
+
+@dataclass(frozen=True)
+class SStepConfig:
+    """Training of the policy in one S-step (GPS's policy_opt values for the peg)."""
+
+    iterations: int = 4000
+    """Adam steps per S-step."""
+    batch_size: int = 25
+    """Samples per minibatch."""
+    lr: float = 1e-3
+    """Adam learning rate (fixed)."""
+    weight_decay: float = 0.005
+    """L2 coefficient on all parameters (Adam's weight_decay: adds weight_decay * theta to the
+    gradient)."""
+    ent_reg: float = 0.0
+    """Entropy regulariser of the closed-form variance."""
+    num_threads: int = 1
+    """torch intra-op threads while training (1 is fastest for this tiny network); restored
+    afterwards. 0 leaves the setting alone."""
+    loss_every: int = 100
+    """Record the mean minibatch loss over every this many steps in ``SStepResult.losses``."""
+
+
+@dataclass(frozen=True, eq=False)
+class SStepResult:
+    """Diagnostics of one S-step."""
+
+    losses: np.ndarray
+    """[iterations // loss_every] mean minibatch loss (without weight decay) per window."""
+    final_loss: float
+    """Weighted loss over all training data after training (without weight decay)."""
+    var: np.ndarray
+    """[dU] the new diagonal policy variance."""
+    seconds: float
+    """Wall time of the training loop."""
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Run with n torch intra-op threads (n = 0: unchanged), then restore the setting."""
+    old = torch.get_num_threads()
+    if n > 0 and n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != old:
+            torch.set_num_threads(old)
+
+
+def normalise_weights(wt: np.ndarray) -> np.ndarray:
+    """GPS's sample-weight renormalisation: mean one, clipped at twice the robust median, / median.
+
+    Args:
+        wt: non-negative weights [...] with at least one above 1e-2 after rescaling.
+
+    Returns:
+        weights of the same shape.
+    """
+    wt = np.asarray(wt, dtype=np.float64)
+    wt = wt * (wt.size / np.sum(wt))
+    med = np.median(wt[wt > 1e-2])
+    return np.minimum(wt, 2.0 * med) / med
+
+
+def minibatch_loss_and_grad(
+    linears: list[nn.Linear], x: torch.Tensor, u: torch.Tensor, P: torch.Tensor
+) -> torch.Tensor:
+    """Loss (1 / (2 B)) sum_b r_b' P_b r_b with r = u - mlp(x); its gradients go into ``.grad``.
+
+    Args:
+        linears: the MLP's layers (ReLU between consecutive ones, none after the last), each
+            with ``.grad`` tensors allocated for weight and bias.
+        x: normalised states [B, dX]; u: targets [B, dU]; P: symmetric weights [B, dU, dU].
+
+    Returns:
+        the loss (0-d tensor). Call under ``torch.no_grad()``.
+    """
+    acts, pre = [x], []
+    h = x
+    last = len(linears) - 1
+    for i, layer in enumerate(linears):
+        z = torch.addmm(layer.bias, h, layer.weight.t())
+        if i < last:
+            pre.append(z)
+            h = torch.relu(z)
+            acts.append(h)
+        else:
+            h = z
+    r = u - h
+    Pr = torch.bmm(P, r.unsqueeze(2)).squeeze(2)
+    scale = 1.0 / (2.0 * x.shape[0])
+    loss = (r * Pr).sum() * scale
+    d = Pr.mul_(-2.0 * scale)  # d loss / d output (P symmetric)
+    for i in range(last, -1, -1):
+        layer = linears[i]
+        torch.mm(d.t(), acts[i], out=layer.weight.grad)
+        torch.sum(d, 0, out=layer.bias.grad)
+        if i > 0:
+            d = torch.mm(d, layer.weight).mul_(pre[i - 1] > 0)
+    return loss
+
+
+class GaussianMLPPolicy(nn.Module):
+    """Gaussian MLP policy with observation normalisation and a diagonal closed-form variance.
+
+    Args:
+        dX: state size.
+        dU: action size.
+        config: architecture and initial variance.
+        seed: seed of the torch.Generator that draws the initial weights (torch's default
+            Linear initialisation: Kaiming-uniform weights, uniform biases).
+    """
+
+    def __init__(self, dX: int, dU: int, config: PolicyNetConfig = PolicyNetConfig(), seed: int = 0):
+        super().__init__()
+        self.dX, self.dU, self.config = int(dX), int(dU), config
+        sizes = (self.dX, *config.hidden, self.dU)
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            layers.append(nn.Linear(a, b))
+            if i < len(sizes) - 2:
+                layers.append(nn.ReLU())
+        self.net = nn.Sequential(*layers)
+        gen = torch.Generator().manual_seed(int(seed))
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                # torch's default Linear initialisation, drawn from our generator
+                nn.init.kaiming_uniform_(layer.weight, a=5**0.5, generator=gen)
+                bound = 1.0 / layer.in_features**0.5
+                nn.init.uniform_(layer.bias, -bound, bound, generator=gen)
+        self.register_buffer("obs_mean", torch.zeros(self.dX))
+        self.register_buffer("obs_std", torch.ones(self.dX))
+        self.register_buffer("normaliser_set", torch.tensor(False))
+        init_var = torch.full((self.dU,), float(config.init_var), dtype=torch.float64)
+        self.register_buffer("var", init_var)
+
+    def _linears(self) -> list[nn.Linear]:
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
+    # ------------------------------------------------------------------ evaluation
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Mean action mu(x) [..., dU] of raw (unnormalised) states x [..., dX] (float32)."""
+        return self.net((x - self.obs_mean) / self.obs_std)
+
+    def _mean_numpy(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x)
+        if x.shape[-1] != self.dX:
+            raise ValueError(f"states must be [..., {self.dX}], got {x.shape}")
+        with torch.inference_mode(), _torch_threads(self.config.num_threads):
+            xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+            return self.forward(xt).numpy().astype(np.float64)
+
+    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """Batched actions mu(x) + sqrt(var) * noise (the sampler's controller interface).
+
+        Args:
+            t: time index (unused: the policy is stationary; kept for the sampler's interface).
+            x: states [..., dX].
+            noise: standard-normal draws [..., dU], or None for the mean.
+
+        Returns:
+            u [..., dU] float64.
+        """
+        u = self._mean_numpy(x)
+        if noise is not None:
+            u = u + np.sqrt(self.var.numpy()) * noise
+        return u
+
+    def prob(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean [..., dU] and covariance [..., dU, dU] of pi(u | x) at states X [..., dX]."""
+        mean = self._mean_numpy(X)
+        covar = np.broadcast_to(np.diag(self.var.numpy()), mean.shape + (self.dU,)).copy()
+        return mean, covar
+
+    # ------------------------------------------------------------------ S-step
+    def fit(
+        self,
+        X: np.ndarray,
+        tgt_mu: np.ndarray,
+        tgt_prc: np.ndarray,
+        tgt_wt: np.ndarray | None = None,
+        seed: int = 0,
+        config: SStepConfig = SStepConfig(),
+    ) -> SStepResult:
+        """One S-step: precision-weighted regression of mu(x) onto the local controllers' actions.
+
+        Args:
+            X: states [..., dX] (e.g. [M, N, T, dX]).
+            tgt_mu: local controllers' mean actions K_t x + k_t at those states [..., dU].
+            tgt_prc: their precisions inv(pol_covar_t) [..., dU, dU].
+            tgt_wt: weights [...] (None: all ones, as in MDGPS).
+            seed: seed of the torch.Generator for the minibatch order.
+            config: training settings.
+
+        Returns:
+            SStepResult; the policy's weights, normaliser (first call only) and var are updated.
+        """
+        dX, dU = self.dX, self.dU
+        X = np.asarray(X, dtype=np.float64).reshape(-1, dX)
+        n = X.shape[0]
+        mu = np.asarray(tgt_mu, dtype=np.float64).reshape(n, dU)
+        prc = np.asarray(tgt_prc, dtype=np.float64).reshape(n, dU, dU)
+        wt = np.ones(n) if tgt_wt is None else normalise_weights(np.asarray(tgt_wt).reshape(n))
+        if n < 1:
+            raise ValueError("fit needs at least one sample")
+
+        if not bool(self.normaliser_set):
+            self.obs_mean.copy_(torch.from_numpy(X.mean(axis=0)).float())
+            self.obs_std.copy_(torch.from_numpy(np.maximum(X.std(axis=0), 1e-3)).float())
+            self.normaliser_set.fill_(True)
+
+        # Everything the loop touches is precomputed: normalised states, folded precisions, and the
+        # minibatch order, gathered in chunks.
+        Xt = ((torch.from_numpy(X).float() - self.obs_mean) / self.obs_std).contiguous()
+        Ut = torch.from_numpy(mu).float()
+        Pw = wt[:, None, None] * prc
+        Pt = torch.from_numpy(0.5 * (Pw + np.swapaxes(Pw, -1, -2))).float()
+        bs = int(config.batch_size)
+        iters = int(config.iterations)
+        gen = torch.Generator().manual_seed(int(seed))
+        n_perm = -(-iters * bs // n)  # ceil
+        order = torch.cat([torch.randperm(n, generator=gen) for _ in range(n_perm)])[: iters * bs]
+        order = order.view(iters, bs)
+
+        # Gradients by hand (the network is a plain ReLU MLP; ``minibatch_loss_and_grad`` is
+        # checked against autograd in the tests): 2.5x faster than autograd for this tiny net.
+        linears = self._linears()
+        params = [p for layer in linears for p in (layer.weight, layer.bias)]
+        for p in params:
+            p.grad = torch.zeros_like(p)
+        opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+        window = max(1, int(config.loss_every))
+        losses = torch.zeros(iters // window)
+        acc = torch.zeros(())
+        chunk = 500
+        start = time.perf_counter()
+        with _torch_threads(config.num_threads), torch.no_grad():
+            for c0 in range(0, iters, chunk):
+                idx = order[c0 : c0 + chunk]
+                Xb, Ub, Pb = Xt[idx], Ut[idx], Pt[idx]
+                for j in range(idx.shape[0]):
+                    acc += minibatch_loss_and_grad(linears, Xb[j], Ub[j], Pb[j])
+                    opt.step()
+                    i = c0 + j + 1
+                    if i % window == 0:
+                        losses[i // window - 1] = acc / window
+                        acc.zero_()
+            r = Ut - self.net(Xt)
+            final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * n))
+        for p in params:
+            p.grad = None
+        seconds = time.perf_counter() - start
+
+        A = (prc.sum(axis=0) + 2.0 * n * config.ent_reg * np.ones((dU, dU))) / wt.sum()
+        var = 1.0 / np.diag(A)
+        self.var.copy_(torch.from_numpy(var))
+        return SStepResult(
+            losses=losses.numpy().astype(np.float64), final_loss=final, var=var, seconds=seconds
+        )

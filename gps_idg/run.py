@@ -1,0 +1,106 @@
+"""`python -m gps_idg.run EXPERIMENT_DIR`: run an experiment into a run directory.
+
+    python -m gps_idg.run experiments/peg_mdgps [--logdir DIR] [--seed N] [--set key=value ...]
+                                                [--resume] [--workers N] [--quiet]
+
+A run directory holds:
+
+- `config.json`: the resolved config (after `--seed` and `--set`), reloaded by `--resume`;
+- `tb/`: TensorBoard event files (`tensorboard --logdir DIR`);
+- `checkpoint.pt`: the full state after the last finished iteration (weights-only, atomic);
+- `results.json`: per-iteration and final metrics (keys in `docs/results.md`);
+- stage outputs such as `robustness.csv` and `robustness.png`.
+
+An invalid config or override stops before any work with one line naming the field and the
+problem, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+from pathlib import Path
+
+from gps_idg.config import ConfigError, apply_overrides, from_dict, load_experiment, to_dict
+
+__all__ = ["main", "resolve_config", "prepare_run_dir"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m gps_idg.run", description=__doc__.split("\n")[0])
+    parser.add_argument("experiment", help="experiment directory holding config.py")
+    parser.add_argument("--logdir", default=None, help="run directory (default: runs/<name>-seed<N>-<time>)")
+    parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config field by its dotted path (repeatable)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --logdir (or the newest run of this experiment)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes for independent work (gamma sweeps); default: config")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    return parser
+
+
+def resolve_config(experiment: str, seed: int | None, overrides: list[str], workers: int | None = None):
+    """The experiment's CONFIG with `--seed`, `--workers` and `--set` applied and validated."""
+    config = load_experiment(experiment)
+    extra = list(overrides)
+    if seed is not None:
+        extra.insert(0, f"seed={seed}")
+    if workers is not None:
+        extra.insert(0, f"workers={workers}")
+    return apply_overrides(config, extra)
+
+
+def _newest_run(root: Path, name: str) -> Path | None:
+    runs = sorted(p for p in root.glob(f"{name}-seed*") if (p / "config.json").is_file())
+    return runs[-1] if runs else None
+
+
+def prepare_run_dir(config, logdir: str | None, resume: bool) -> tuple[object, Path, bool]:
+    """Create (or reopen, with `resume`) the run directory; returns (config, run_dir, resuming)."""
+    from gps_idg import checkpoint
+
+    if resume:
+        run_dir = Path(logdir) if logdir else _newest_run(Path("runs"), config.name)
+        if run_dir is None or not (run_dir / "config.json").is_file():
+            raise ConfigError("--resume", f"no run to resume (looked in {logdir or 'runs/'})")
+        saved = json.loads((run_dir / "config.json").read_text())
+        config = from_dict(type(config), saved)
+        return config, run_dir, True
+    if logdir:
+        run_dir = Path(logdir)
+        if (run_dir / "config.json").exists():
+            raise ConfigError("--logdir", f"{run_dir} already holds a run; use --resume or another --logdir")
+    else:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = Path("runs") / f"{config.name}-seed{config.seed}-{stamp}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint.atomic_write_json(run_dir / "config.json", to_dict(config))
+    return config, run_dir, False
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        config = resolve_config(args.experiment, args.seed, args.overrides, args.workers)
+        config, run_dir, resuming = prepare_run_dir(config, args.logdir, args.resume)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from gps_idg.experiment import run_experiment
+
+    print(f"run directory: {run_dir}" + (" (resuming)" if resuming else ""), flush=True)
+    results = run_experiment(config, run_dir, resume=resuming, progress=not args.quiet)
+    summary = results.get("summary", {})
+    if summary:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,6 @@
+"""Test-suite settings: headless rendering, and one BLAS thread per test worker."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "1")

@@ -1,0 +1,194 @@
+"""Tests for gps_idg.algorithms.idg: the LQ game backward pass and the critical gamma."""
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from gps_idg.algorithms.idg import closed_loop_hinf_sq, critical_gamma, game_backward
+from gps_idg.algorithms.lqr import lqr_backward
+
+
+def random_game(rng, lead, T, dX, dU, dV, gamma, scale=0.3):
+    """Random time-varying LQ game; the v block of the cost is -gamma I plus a small PSD part."""
+    dZ = dX + dU + dV
+    Fm = rng.normal(size=lead + (T, dX, dZ)) * scale
+    Fm[..., :dX] += 0.7 * np.eye(dX)
+    Fm[..., dX + dU :] *= 0.3
+    fv = rng.normal(size=lead + (T, dX)) * 0.1
+    W = rng.normal(size=lead + (T, dX + dU, dX + dU))
+    Cm = np.zeros(lead + (T, dZ, dZ))
+    Cm[..., : dX + dU, : dX + dU] = W @ np.swapaxes(W, -1, -2) / (dX + dU) + 0.1 * np.eye(dX + dU)
+    Cm[..., dX + dU :, dX + dU :] = -gamma * np.eye(dV)
+    cv = rng.normal(size=lead + (T, dZ))
+    return Fm, fv, Cm, cv
+
+
+def reference_game(Fm, fv, Cm, cv, dU):
+    """Slow, readable per-step joint-control recursion with explicit Schur complements."""
+    T, dX, dZ = Fm.shape
+    Vxx, Vx = np.zeros((dX, dX)), np.zeros(dX)
+    gains = []
+    for t in reversed(range(T)):
+        Q = Cm[t] + Fm[t].T @ Vxx @ Fm[t]
+        q = cv[t] + Fm[t].T @ (Vx + Vxx @ fv[t])
+        u, v, x = slice(dX, dX + dU), slice(dX + dU, dZ), slice(0, dX)
+        Quu, Quv, Qvv = Q[u, u], Q[u, v], Q[v, v]
+        Su = Quu - Quv @ np.linalg.solve(Qvv, Quv.T)
+        Sv = Qvv - Quv.T @ np.linalg.solve(Quu, Quv)
+        assert np.linalg.eigvalsh(Quu).min() > 0 and np.linalg.eigvalsh(Qvv).max() < 0
+        Ku = -np.linalg.solve(Su, Q[u, x] - Quv @ np.linalg.solve(Qvv, Q[v, x]))
+        ku = -np.linalg.solve(Su, q[u] - Quv @ np.linalg.solve(Qvv, q[v]))
+        Kv = -np.linalg.solve(Sv, Q[v, x] - Quv.T @ np.linalg.solve(Quu, Q[u, x]))
+        kv = -np.linalg.solve(Sv, q[v] - Quv.T @ np.linalg.solve(Quu, q[u]))
+        # Full value recursion, block by block.
+        Qux, Qvx = Q[u, x], Q[v, x]
+        Vxx = (Q[x, x] + Ku.T @ Quu @ Ku + Kv.T @ Qvv @ Kv + Ku.T @ Qux + Qux.T @ Ku
+               + Kv.T @ Qvx + Qvx.T @ Kv + Ku.T @ Quv @ Kv + Kv.T @ Quv.T @ Ku)
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        Vx = (q[x] + Ku.T @ q[u] + Kv.T @ q[v] + Ku.T @ Quu @ ku + Kv.T @ Qvv @ kv
+              + Qux.T @ ku + Qvx.T @ kv + Ku.T @ Quv @ kv + Kv.T @ Quv.T @ ku)
+        gains.append((Ku, ku, Kv, kv, Vxx, Vx))
+    return [np.stack(a[::-1]) for a in zip(*gains)]
+
+
+def rollout(Fm, fv, Cm, cv, policy, x0):
+    """Cost of a rollout where policy(t, x) returns the joint action [u; v]."""
+    x, J = x0, 0.0
+    for t in range(Fm.shape[0]):
+        z = np.r_[x, policy(t, x)]
+        J += 0.5 * z @ Cm[t] @ z + z @ cv[t]
+        x = Fm[t] @ z + fv[t]
+    return J
+
+
+def test_matches_reference_schur_recursion():
+    rng = np.random.default_rng(0)
+    Fm, fv, Cm, cv = random_game(rng, (), 25, 5, 3, 2, gamma=5.0)
+    res = game_backward(Fm, fv, Cm, cv, 3)
+    assert res.bounded_all
+    Ku, ku, Kv, kv, Vxx, Vx = reference_game(Fm, fv, Cm, cv, 3)
+    for name, ref in (("Ku", Ku), ("ku", ku), ("Kv", Kv), ("kv", kv)):
+        np.testing.assert_allclose(getattr(res, name), ref, atol=1e-9)
+    np.testing.assert_allclose(res.Vxx[:-1], Vxx, atol=1e-9)
+    np.testing.assert_allclose(res.Vx[:-1], Vx, atol=1e-9)
+
+
+def test_saddle_inequalities_and_value():
+    rng = np.random.default_rng(1)
+    Fm, fv, Cm, cv = random_game(rng, (), 20, 4, 2, 2, gamma=4.0)
+    res = game_backward(Fm, fv, Cm, cv, 2)
+    assert res.bounded_all
+    x0 = rng.normal(size=4)
+
+    def saddle(t, x, du=0.0, dv=0.0):
+        return np.r_[res.Ku[t] @ x + res.ku[t] + du, res.Kv[t] @ x + res.kv[t] + dv]
+
+    J_star = rollout(Fm, fv, Cm, cv, saddle, x0)
+    np.testing.assert_allclose(J_star, 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0],
+                               rtol=1e-10)
+    for _ in range(10):
+        du = rng.normal(size=(20, 2)) * rng.uniform(0.01, 1.0)
+        dv = rng.normal(size=(20, 2)) * rng.uniform(0.01, 1.0)
+        J_v = rollout(Fm, fv, Cm, cv, lambda t, x: saddle(t, x, dv=dv[t]), x0)
+        J_u = rollout(Fm, fv, Cm, cv, lambda t, x: saddle(t, x, du=du[t]), x0)
+        assert J_v < J_star < J_u
+
+
+def test_large_gamma_reduces_to_lqr():
+    rng = np.random.default_rng(2)
+    dX, dU, dV = 4, 2, 3
+    Fm, fv, Cm, cv = random_game(rng, (), 15, dX, dU, dV, gamma=1e9)
+    cv[..., dX + dU :] = 0.0
+    res = game_backward(Fm, fv, Cm, cv, dU)
+    n = dX + dU
+    ref = lqr_backward(Fm[..., :n], fv, Cm[..., :n, :n], cv[..., :n])
+    np.testing.assert_allclose(res.Ku, ref.K, atol=1e-6)
+    np.testing.assert_allclose(res.ku, ref.k, atol=1e-6)
+    np.testing.assert_allclose(res.Vxx, ref.Vxx, rtol=1e-6, atol=1e-6)
+    assert np.abs(res.Kv).max() < 1e-6
+
+
+def test_batched_matches_single_and_regularised_value():
+    rng = np.random.default_rng(3)
+    Fm, fv, Cm, cv = random_game(rng, (2, 3), 10, 3, 2, 2, gamma=6.0)
+    res = game_backward(Fm, fv, Cm, cv, 2, mu_u=0.5, mu_v=0.7)
+    for i in range(2):
+        for j in range(3):
+            one = game_backward(Fm[i, j], fv[i, j], Cm[i, j], cv[i, j], 2, mu_u=0.5, mu_v=0.7)
+            for name in ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "Vc", "dV", "u_ok", "v_ok"):
+                np.testing.assert_allclose(getattr(res, name)[i, j], getattr(one, name), atol=1e-12)
+    # With regularisation the gains change, and the value is still the exact value of that pair.
+    r = game_backward(Fm[0, 0], fv[0, 0], Cm[0, 0], cv[0, 0], 2, mu_u=0.5, mu_v=0.7)
+    x0 = rng.normal(size=3)
+    J = rollout(Fm[0, 0], fv[0, 0], Cm[0, 0], cv[0, 0],
+                lambda t, x: np.r_[r.Ku[t] @ x + r.ku[t], r.Kv[t] @ x + r.kv[t]], x0)
+    np.testing.assert_allclose(J, 0.5 * x0 @ r.Vxx[0] @ x0 + x0 @ r.Vx[0] + r.Vc[0], rtol=1e-10)
+    assert np.abs(r.Ku - game_backward(Fm[0, 0], fv[0, 0], Cm[0, 0], cv[0, 0], 2).Ku).max() > 1e-4
+
+
+def lti_example():
+    rng = np.random.default_rng(4)
+    dX, dU, dV = 4, 2, 2
+    A = rng.normal(size=(dX, dX)) * 0.5
+    B = rng.normal(size=(dX, dU))
+    E = rng.normal(size=(dX, dV)) * 0.3
+    Q, R = np.eye(dX), np.eye(dU)
+    P = sl.solve_discrete_are(A, B, Q, R)
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return A, B, E, Q, R, K
+
+
+def test_hinf_sweep_on_analytic_first_order_system():
+    a, e, c = 0.6, 0.5, 2.0  # G(z) = c e / (z - a): peak at z = 1
+    h = closed_loop_hinf_sq(np.array([[a]]), np.array([[e]]), np.array([[c]]))
+    np.testing.assert_allclose(h, (c * e / (1 - a)) ** 2, rtol=1e-10)
+    h = closed_loop_hinf_sq(np.array([[-a]]), np.array([[e]]), np.array([[c]]))  # peak at z = -1
+    np.testing.assert_allclose(h, (c * e / (1 - a)) ** 2, rtol=1e-10)
+
+
+def test_critical_gamma_tends_to_hinf_norm_squared():
+    A, B, E, Q, R, K = lti_example()
+    Acl = A + B @ K
+    assert np.abs(np.linalg.eigvals(Acl)).max() < 1
+    C = np.linalg.cholesky(Q + K.T @ R @ K).T  # C'C = Q + K'RK
+    h = closed_loop_hinf_sq(Acl, E, C)
+    errors = []
+    for T in (5, 50, 300):
+        g = critical_gamma(A, B, E, Q, R, K, T, rtol=1e-8)
+        assert g.gamma > g.lower and g.gamma / g.lower - 1 <= 1e-8
+        errors.append(abs(g.gamma - h) / h)
+    assert errors[-1] < 1e-3 and errors[1] < 0.05
+    assert errors[0] > errors[1] >= errors[2]
+    # The saddle (u also optimising against v) needs less attenuation than the fixed LQR gain.
+    g_game = critical_gamma(A, B, E, Q, R, None, 300)
+    assert g_game.gamma < h
+
+
+def test_flags_gamma_below_critical_as_unbounded():
+    A, B, E, Q, R, _ = lti_example()
+    T = 60
+    g = critical_gamma(A, B, E, Q, R, None, T, rtol=1e-6).gamma
+    dX, dU, dV = 4, 2, 2
+    dZ = dX + dU + dV
+    Fm = np.broadcast_to(np.c_[A, B, E], (T, dX, dZ))
+    gammas = np.array([0.5 * g, 0.99 * g, 1.01 * g, 2.0 * g])
+    Cm = np.zeros((4, T, dZ, dZ))
+    Cm[..., :dX, :dX] = Q
+    Cm[..., dX : dX + dU, dX : dX + dU] = R
+    Cm[..., dX + dU :, dX + dU :] = -gammas[:, None, None, None] * np.eye(dV)
+    res = game_backward(Fm, np.zeros((T, dX)), Cm, np.zeros((T, dZ)), dU)
+    assert res.bounded_all.tolist() == [False, False, True, True]
+    assert res.u_ok.all()  # the minimiser is fine; it is the adversary that becomes unbounded
+    assert not res.v_ok[0, 0] and res.v_ok[0, -1]  # unboundedness appears going back in time
+    assert np.isfinite(res.Ku).all() and np.isfinite(res.Vxx).all()
+
+
+def test_shape_errors():
+    rng = np.random.default_rng(5)
+    Fm, fv, Cm, cv = random_game(rng, (), 4, 3, 2, 2, gamma=1.0)
+    with pytest.raises(ValueError):
+        game_backward(Fm, fv, Cm, cv, 4)
+    with pytest.raises(ValueError):
+        game_backward(Fm, fv, Cm[..., :5, :5], cv, 2)
+    with pytest.raises(ValueError):
+        critical_gamma(*lti_example(), 10, bracket=(1e3, 1e4))

@@ -1,0 +1,199 @@
+"""iLQG and iDG on LQ problems (one exact step), a pendulum swing-up and the youBot task."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from gps_idg.algorithms.costs import (
+    CostSum,
+    DisturbancePenalty,
+    StateQuadraticCost,
+    TorqueCost,
+    TrajectoryCost,
+)
+from gps_idg.algorithms.idg import game_backward
+from gps_idg.algorithms.ilqg import (
+    Model,
+    TrajOptConfig,
+    fd_linearize,
+    idg,
+    ilqg,
+    initial_disturbance,
+    rollout,
+)
+from gps_idg.algorithms.lqr import lqr_backward
+
+DT, G, DAMPING = 0.05, 9.81, 0.1  # (s), (m/s^2), (1/s); unit mass and length
+
+
+def pendulum_step(x, u, v=None):
+    """Semi-implicit Euler pendulum, theta = 0 hanging down; v adds to the torque."""
+    tau = u[0] + (0.0 if v is None else v[0])
+    w = x[1] + DT * (tau - G * np.sin(x[0]) - DAMPING * x[1])
+    return np.array([x[0] + DT * w, w])
+
+
+def pendulum_linearize(xs, us, vs):
+    T = us.shape[0]
+    fx, fu = np.zeros((T, 2, 2)), np.zeros((T, 2, 1))
+    dw_dth, dw_dw = -DT * G * np.cos(xs[:, 0]), 1.0 - DT * DAMPING
+    fx[:, 1, 0], fx[:, 1, 1] = dw_dth, dw_dw
+    fx[:, 0, 0], fx[:, 0, 1] = 1.0 + DT * dw_dth, DT * dw_dw
+    fu[:, 1, 0], fu[:, 0, 0] = DT, DT * DT
+    return fx, fu, (fu.copy() if vs is not None else None)
+
+
+PENDULUM = Model(pendulum_step, pendulum_linearize)
+UP = np.array([np.pi, 0.0])
+T_PEND = 60
+
+
+def pendulum_cost(gamma=None):
+    run = [("torque", TorqueCost(1e-2), 1.0),
+           ("state", StateQuadraticCost(UP, wx=np.array([1.0, 0.1])), 1.0)]
+    if gamma is not None:
+        run.append(("disturbance", DisturbancePenalty(gamma), 1.0))
+    final = CostSum(("final", StateQuadraticCost(UP, wx=np.array([100.0, 10.0])), 1.0))
+    return TrajectoryCost(CostSum(*run), final)
+
+
+def test_fd_linearize_matches_analytic():
+    rng = np.random.default_rng(0)
+    xs, us, vs = rng.normal(size=(5, 2)), rng.normal(size=(5, 1)), rng.normal(size=(5, 1))
+    for a, b in zip(pendulum_linearize(xs, us, vs), fd_linearize(pendulum_step)(xs, us, vs)):
+        np.testing.assert_allclose(a, b, atol=1e-8)
+
+
+def linear_model(A, B, E=None):
+    def step(x, u, v=None):
+        return A @ x + B @ u + (0.0 if v is None else E @ v)
+
+    def linearize(xs, us, vs):
+        T = us.shape[0]
+        return (np.broadcast_to(A, (T,) + A.shape), np.broadcast_to(B, (T,) + B.shape),
+                None if vs is None else np.broadcast_to(E, (T,) + E.shape))
+
+    return Model(step, linearize)
+
+
+def lq_setup(rng, T=20, dX=3, dU=2, dV=2):
+    A = np.eye(dX) + 0.1 * rng.normal(size=(dX, dX))
+    B = 0.3 * rng.normal(size=(dX, dU))
+    E = 0.1 * rng.normal(size=(dX, dV))
+    target = rng.normal(size=dX)
+    return A, B, E, target
+
+
+def test_ilqg_solves_lq_problem_in_one_step():
+    rng = np.random.default_rng(1)
+    A, B, E, target = lq_setup(rng)
+    T, dX, dU = 20, 3, 2
+    cost = TrajectoryCost(CostSum(("x", StateQuadraticCost(target, wx=1.0), 1.0),
+                                  ("u", TorqueCost(0.5), 1.0)),
+                          CostSum(("xf", StateQuadraticCost(target, wx=5.0), 1.0)))
+    x0 = rng.normal(size=dX)
+    res = ilqg(linear_model(A, B), cost, x0, np.zeros((T, dU)),
+               config=TrajOptConfig(mu_init=0.0, tol_grad=1e-9))
+    assert res.converged and res.accepted == 1 and res.alpha[0] == 1.0
+    # Optimal cost from the absolute-coordinate LQR: 0.5 x'Qx - x'Q target + const terms.
+    n = dX + dU
+    Cm = np.zeros((T, n, n))
+    Cm[:, :dX, :dX], Cm[:, dX:, dX:] = np.eye(dX), 0.5 * np.eye(dU)
+    cv = np.zeros((T, n))
+    cv[:, :dX] = -target
+    lqr = lqr_backward(np.broadcast_to(np.c_[A, B], (T, dX, n)), np.zeros((T, dX)), Cm, cv,
+                       Vxx_final=5.0 * np.eye(dX), Vx_final=-5.0 * target)
+    const = 0.5 * target @ target * T + 2.5 * target @ target
+    J_opt = 0.5 * x0 @ lqr.Vxx[0] @ x0 + x0 @ lqr.Vx[0] + lqr.Vc[0] + const
+    np.testing.assert_allclose(res.cost[-1], J_opt, rtol=1e-10)
+    np.testing.assert_allclose(res.K, lqr.K, atol=1e-10)
+
+
+def test_idg_solves_lq_game_in_one_step():
+    rng = np.random.default_rng(2)
+    A, B, E, target = lq_setup(rng)
+    T, dX, dU, dV = 20, 3, 2, 2
+    cost = TrajectoryCost(CostSum(("x", StateQuadraticCost(target, wx=1.0), 1.0),
+                                  ("u", TorqueCost(0.5), 1.0), ("v", DisturbancePenalty(3.0), 1.0)),
+                          CostSum(("xf", StateQuadraticCost(target, wx=5.0), 1.0)))
+    x0 = rng.normal(size=dX)
+    res = idg(linear_model(A, B, E), cost, x0, np.zeros((T, dU)), np.zeros((T, dV)),
+              config=TrajOptConfig(mu_init=0.0, tol_grad=1e-9))
+    assert res.converged and res.accepted == 1 and res.saddle.all()
+    dZ = dX + dU + dV
+    Cm = np.zeros((T, dZ, dZ))
+    Cm[:, :dX, :dX], Cm[:, dX:dX + dU, dX:dX + dU] = np.eye(dX), 0.5 * np.eye(dU)
+    Cm[:, dX + dU:, dX + dU:] = -3.0 * np.eye(dV)
+    cv = np.zeros((T, dZ))
+    cv[:, :dX] = -target
+    game = game_backward(np.broadcast_to(np.c_[A, B, E], (T, dX, dZ)), np.zeros((T, dX)), Cm, cv,
+                         dU, Vxx_final=5.0 * np.eye(dX), Vx_final=-5.0 * target)
+    const = 0.5 * target @ target * T + 2.5 * target @ target
+    J_saddle = 0.5 * x0 @ game.Vxx[0] @ x0 + x0 @ game.Vx[0] + game.Vc[0] + const
+    np.testing.assert_allclose(res.cost[-1], J_saddle, rtol=1e-10)
+    np.testing.assert_allclose(res.K, game.Ku, atol=1e-10)
+    np.testing.assert_allclose(res.Kv, game.Kv, atol=1e-10)
+
+
+@pytest.mark.parametrize("schedule", ["tassa", "paper"])
+def test_ilqg_pendulum_swing_up(schedule):
+    res = ilqg(PENDULUM, pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)),
+               config=TrajOptConfig(schedule=schedule, tol_rel=1e-6))
+    assert res.converged, res.reason
+    assert abs(res.xs[-1, 0] - np.pi) < 0.01 and abs(res.xs[-1, 1]) < 0.05
+    assert res.iterations <= 15 and res.iterations == len(res.cost) - 1 == len(res.mu)
+    assert np.all(np.diff(res.cost) <= 1e-12)  # iLQG never accepts an increase
+    np.testing.assert_allclose(rollout(PENDULUM, np.zeros(2), res.us), res.xs)
+
+
+@pytest.mark.parametrize("schedule", ["tassa", "paper"])
+def test_idg_pendulum_swing_up_is_a_local_saddle(schedule):
+    gamma = 0.1
+    cost = pendulum_cost(gamma)
+    v0 = initial_disturbance(np.random.default_rng(3), T_PEND, 1)
+    res = idg(PENDULUM, cost, np.zeros(2), np.zeros((T_PEND, 1)), v0,
+              config=TrajOptConfig(schedule=schedule, tol_rel=1e-8))
+    assert res.converged, res.reason
+    assert res.saddle.all()
+    assert abs(res.xs[-1, 0] - np.pi) < 0.01 and res.iterations <= 20
+    assert np.abs(res.vs).max() > 0.1  # the adversary does act
+
+    def J(du=None, dv=None):
+        """Cost with u (or v) on its feedback law around the saddle and the other perturbed."""
+        x, us, vs = np.zeros(2), np.empty((T_PEND, 1)), np.empty((T_PEND, 1))
+        xs = [x]
+        for t in range(T_PEND):
+            dx = x - res.xs[t]
+            us[t] = res.us[t] + res.K[t] @ dx + (0.0 if du is None else du[t])
+            vs[t] = res.vs[t] + res.Kv[t] @ dx + (0.0 if dv is None else dv[t])
+            x = pendulum_step(x, us[t], vs[t])
+            xs.append(x)
+        return cost.total(np.array(xs), us, vs)
+
+    J_star = J()
+    np.testing.assert_allclose(J_star, res.cost[-1], rtol=1e-12)
+    rng = np.random.default_rng(4)
+    for _ in range(4):
+        d = 0.2 * rng.normal(size=(T_PEND, 1))
+        assert J(dv=d) < J_star < J(du=d)
+
+
+def test_idg_flags_gamma_below_critical():
+    res = idg(PENDULUM, pendulum_cost(1e-3), np.zeros(2), np.zeros((T_PEND, 1)),
+              np.zeros((T_PEND, 1)), config=TrajOptConfig(max_iter=5))
+    assert not res.saddle.all()
+
+
+def test_youbot_reaches_goal():
+    if importlib.util.find_spec("gps_idg.envs.youbot") is None:
+        pytest.skip("gps_idg.envs.youbot is not written yet")
+    from gps_idg.algorithms.ilqg import youbot_problem
+
+    for condition in (0, 1):
+        prob = youbot_problem(condition)
+        r = ilqg(prob.model, prob.cost(None), prob.x0, prob.us0, config=prob.config)
+        assert prob.distance(r.xs) < 0.1 and r.iterations <= 30
+        for gamma in (1.5, 10.0):
+            g = idg(prob.model, prob.cost(gamma), prob.x0, prob.us0, prob.vs0, config=prob.config)
+            assert prob.distance(g.xs) < 0.1 and g.iterations <= 30

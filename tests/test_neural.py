@@ -1,0 +1,168 @@
+"""Tests of gps_idg.policies.neural: the Gaussian MLP policy and its S-step."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig, SStepConfig, normalise_weights
+
+FAST = SStepConfig(iterations=1500)
+
+
+def linear_data(seed, M=2, N=5, T=40, dX=6, dU=3):
+    rng = np.random.default_rng(seed)
+    X = 3.0 + 2.0 * rng.standard_normal((M, N, T, dX))  # off-centre, wide: needs the normaliser
+    W = rng.standard_normal((dU, dX))
+    b = rng.standard_normal(dU)
+    U = X @ W.T + b
+    P = np.broadcast_to(np.eye(dU), (M, N, T, dU, dU))
+    return X, U, P, W, b
+
+
+def test_regression_recovers_a_linear_policy():
+    X, U, P, W, b = linear_data(0)
+    pol = GaussianMLPPolicy(6, 3, seed=0)
+    res = pol.fit(X, U, P, seed=0, config=SStepConfig(iterations=3000))
+    Xt = 3.0 + 2.0 * np.random.default_rng(1).standard_normal((500, 6))
+    Ut = Xt @ W.T + b
+    mean, covar = pol.prob(Xt)
+    rel = np.sqrt(np.mean((mean - Ut) ** 2) / np.mean((Ut - Ut.mean(0)) ** 2))
+    assert rel < 0.1
+    assert res.losses[-1] < 0.05 * res.losses[0]
+    assert covar.shape == (500, 3, 3)
+    np.testing.assert_allclose(pol.obs_mean.numpy(), X.reshape(-1, 6).mean(0), rtol=1e-5)
+
+
+def conflicting_targets(n=400, seed=0):
+    """The same states, two target sets with different precisions."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, 3))
+    X2 = np.stack([X, X])  # [2 "conditions", n, dX]
+    uA, uB = np.array([1.0, 0.0]), np.array([0.0, 0.0])
+    U = np.stack([np.broadcast_to(uA, (n, 2)), np.broadcast_to(uB, (n, 2))])
+    PA, PB = np.array([[2.0, 1.0], [1.0, 2.0]]), np.eye(2)
+    P = np.stack([np.broadcast_to(PA, (n, 2, 2)), np.broadcast_to(PB, (n, 2, 2))])
+    best = np.linalg.solve(PA + PB, PA @ uA + PB @ uB)  # (0.625, 0.125)
+    return X2, U, P, best
+
+
+def test_precision_weighting_gives_the_precision_weighted_mean():
+    X, U, P, best = conflicting_targets()
+    # Large batches: the two target sets are mixed in every minibatch, so little minibatch noise.
+    cfg = SStepConfig(iterations=2000, batch_size=100, weight_decay=0.0)
+    pol = GaussianMLPPolicy(3, 2, seed=1)
+    pol.fit(X, U, P, seed=2, config=cfg)
+    mean, _ = pol.prob(X[0])
+    np.testing.assert_allclose(mean.mean(0), best, atol=0.02)  # unweighted would give (0.5, 0)
+    assert mean[:, 1].mean() > 0.08  # the coupled precision pulls a dimension both targets agree on
+    # With equal precisions the same data gives the plain mean.
+    pol2 = GaussianMLPPolicy(3, 2, seed=1)
+    pol2.fit(X, U, np.broadcast_to(np.eye(2), P.shape), seed=2, config=cfg)
+    np.testing.assert_allclose(pol2.prob(X[0])[0].mean(0), [0.5, 0.0], atol=0.02)
+
+
+def test_high_precision_dimension_is_fit_better():
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal((4, 200, 4))
+    target = np.repeat(np.sin(2.0 * X[..., :1]), 2, axis=-1)  # both dimensions: the same function
+    P = np.broadcast_to(np.diag([100.0, 0.01]), (4, 200, 2, 2))  # dimension 0 matters, 1 barely
+    pol = GaussianMLPPolicy(4, 2, seed=0)
+    pol.fit(X, target, P, seed=0, config=SStepConfig(iterations=1500))
+    err = np.mean((pol.prob(X)[0] - target) ** 2, axis=(0, 1))
+    assert err[0] < 0.25 * err[1]
+
+
+def test_closed_form_variance():
+    X, U, _, _, _ = linear_data(2, M=2, N=2, T=10, dU=3)
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((2, 1, 10, 3, 3))
+    P = A @ np.swapaxes(A, -1, -2) + np.eye(3)
+    P = np.broadcast_to(P, (2, 2, 10, 3, 3))
+    pol = GaussianMLPPolicy(6, 3, seed=0)
+    res = pol.fit(X, U, P, seed=0, config=SStepConfig(iterations=10))
+    expected = 1.0 / np.diagonal(P.reshape(-1, 3, 3).mean(0))
+    np.testing.assert_allclose(res.var, expected, rtol=1e-12)
+    np.testing.assert_allclose(pol.var.numpy(), expected, rtol=1e-12)
+    np.testing.assert_allclose(pol.prob(X[0, 0])[1][3], np.diag(expected), rtol=1e-12)
+    res2 = pol.fit(X, U, P, seed=0, config=SStepConfig(iterations=10, ent_reg=0.5))
+    np.testing.assert_allclose(res2.var, 1.0 / (1.0 / expected + 1.0), rtol=1e-12)  # + 2 ent_reg
+
+
+def test_normalise_weights():
+    np.testing.assert_allclose(normalise_weights(np.full(6, 0.3)), 1.0)
+    np.testing.assert_allclose(normalise_weights(np.array([1.0, 1.0, 1.0, 10.0])), [1.0, 1.0, 1.0, 2.0])
+
+
+def test_same_seed_same_weights_and_state_dict_roundtrip():
+    X, U, P, _, _ = linear_data(5)
+    a, b = GaussianMLPPolicy(6, 3, seed=7), GaussianMLPPolicy(6, 3, seed=7)
+    ra = a.fit(X, U, P, seed=3, config=FAST)
+    rb = b.fit(X, U, P, seed=3, config=FAST)
+    for (na, ta), (nb, tb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert na == nb and torch.equal(ta, tb), na
+    np.testing.assert_array_equal(ra.losses, rb.losses)
+    c = GaussianMLPPolicy(6, 3, seed=7)
+    c.fit(X, U, P, seed=4, config=FAST)
+    assert not torch.equal(a.net[0].weight, c.net[0].weight)
+    w7, w8 = (GaussianMLPPolicy(6, 3, seed=s).net[0].weight for s in (7, 8))
+    assert not torch.equal(w7, w8)
+
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    loaded = GaussianMLPPolicy(6, 3, seed=99)
+    loaded.load_state_dict(torch.load(buf, weights_only=True))
+    assert bool(loaded.normaliser_set)
+    x = np.random.default_rng(0).standard_normal((4, 5, 6))
+    noise = np.random.default_rng(1).standard_normal((4, 5, 3))
+    np.testing.assert_array_equal(loaded.act(0, x, noise), a.act(0, x, noise))
+    for p, q in zip(loaded.prob(x), a.prob(x)):
+        np.testing.assert_array_equal(p, q)
+    # The normaliser is kept: a later S-step on shifted data does not recompute it.
+    mean_before = loaded.obs_mean.clone()
+    loaded.fit(X + 5.0, U, P, seed=0, config=SStepConfig(iterations=5))
+    assert torch.equal(loaded.obs_mean, mean_before)
+
+
+def test_act_and_prob_interfaces():
+    pol = GaussianMLPPolicy(6, 3, PolicyNetConfig(hidden=(8,), init_var=0.25), seed=0)
+    assert len([m for m in pol.net if isinstance(m, torch.nn.Linear)]) == 2
+    x = np.random.default_rng(0).standard_normal((4, 5, 6))
+    noise = np.random.default_rng(1).standard_normal((4, 5, 3))
+    mean, covar = pol.prob(x)
+    assert mean.dtype == np.float64 and mean.shape == (4, 5, 3) and covar.shape == (4, 5, 3, 3)
+    np.testing.assert_allclose(covar[2, 3], 0.25 * np.eye(3))
+    np.testing.assert_allclose(pol.act(7, x), mean)
+    np.testing.assert_allclose(pol.act(7, x, noise), mean + 0.5 * noise, rtol=1e-12)
+    with pytest.raises(ValueError):
+        pol.act(0, x[..., :5])
+
+
+def test_training_restores_the_thread_setting():
+    before = torch.get_num_threads()
+    X, U, P, _, _ = linear_data(6, M=1, N=1, T=30)
+    GaussianMLPPolicy(6, 3, seed=0).fit(X, U, P, config=SStepConfig(iterations=5, num_threads=1))
+    assert torch.get_num_threads() == before
+
+
+def test_hand_written_gradients_match_autograd():
+    from gps_idg.policies.neural import minibatch_loss_and_grad
+
+    pol = GaussianMLPPolicy(6, 3, PolicyNetConfig(hidden=(9, 7, 5)), seed=3)
+    g = torch.Generator().manual_seed(0)
+    x, u = torch.randn(25, 6, generator=g), torch.randn(25, 3, generator=g)
+    A = torch.randn(25, 3, 3, generator=g)
+    P = A @ A.transpose(1, 2) + torch.eye(3)
+    r = u - pol.net(x)
+    loss = (r.unsqueeze(1) @ P @ r.unsqueeze(2)).sum() / 50.0
+    loss.backward()
+    expected = [p.grad.clone() for p in pol.net.parameters()]
+    for p in pol.net.parameters():
+        p.grad = torch.full_like(p, 123.0)  # overwritten, not accumulated
+    with torch.no_grad():
+        got_loss = minibatch_loss_and_grad(pol._linears(), x, u, P)
+    torch.testing.assert_close(got_loss, loss.detach())
+    for p, e in zip(pol.net.parameters(), expected):
+        torch.testing.assert_close(p.grad, e, rtol=1e-5, atol=1e-6)

@@ -8,7 +8,9 @@ the peg task (GPS time convention: T = 100 states, 99 transitions per trajectory
   (the oldest ``new`` trajectories dropped);
 * update: a full per-condition ``DynamicsModel.update`` (buffer, warm GMM refit, prior evaluation
   at every step, MAP fit, conditioning, initial state) with the buffer already full;
-* fit_only: ``fit_dynamics`` with an already fitted prior (the per-step maths alone).
+* fit_only: ``fit_dynamics`` with an already fitted prior (the per-step maths alone);
+* policy_prior: a warm ``PolicyPriorGMM.update`` (mixture over [x, pi(x)], D = 33, with the
+  buffer full) plus ``fit``, for a linear stand-in policy (the network's own evaluation excluded).
 
 Each is timed with BLAS limited to one thread (``blas_single_thread``, the default of
 ``GMMPriorConfig.single_thread_blas`` and ``DynamicsConfig.single_thread_blas``) and with the default thread count, in the same process,
@@ -37,6 +39,7 @@ from gps_idg.algorithms.dynamics import (
     transitions,
 )
 from gps_idg.envs import make
+from gps_idg.policies.prior import PolicyPriorConfig, PolicyPriorGMM
 from gps_idg.sampling import NoiseConfig, sample
 
 PD_KP = np.array([30.0, 30.0, 5.0, 10.0, 2.0, 2.0, 2.0])  # N m / rad
@@ -104,6 +107,21 @@ def bench(X, U, X_new, U_new, gmm: GMMPriorConfig, repeats: int) -> dict:
         upd.append(time.perf_counter() - t0)
     res["update_s"] = statistics.median(upd)
     res["fit_only_s"], _ = timed(lambda: fit_dynamics(X_new, U_new, model.prior, cfg), repeats)
+
+    gains = np.random.default_rng(0).standard_normal((U.shape[-1], X.shape[-1]))
+
+    def policy_mean(x):
+        return x @ gains.T
+
+    pol = []
+    for _ in range(repeats):
+        prior = PolicyPriorGMM(PolicyPriorConfig(gmm=gmm), np.random.default_rng(0))
+        prior.update(X, policy_mean)
+        t0 = time.perf_counter()
+        prior.update(X_new, policy_mean)
+        prior.fit(X_new, policy_mean(X_new), np.broadcast_to(np.eye(U.shape[-1]), U_new.shape + U.shape[-1:]))
+        pol.append(time.perf_counter() - t0)
+    res["policy_prior_s"] = statistics.median(pol)
     return res
 
 
@@ -129,7 +147,7 @@ def main() -> None:
           f"D = {2 * X.shape[2] + U.shape[2]}, K = {args.clusters}; sampling took {t_sample:.2f} s")
     print(f"BLAS threads by default: {threads}")
     print(f"{'':12s} {'1 thread':>10s} {'default':>10s} {'default/1':>10s}")
-    for key in ("cold_s", "warm_s", "update_s", "fit_only_s"):
+    for key in ("cold_s", "warm_s", "update_s", "fit_only_s", "policy_prior_s"):
         print(f"{key:12s} {single[key]:10.4f} {default[key]:10.4f} {default[key] / single[key]:10.2f}")
     print(f"EM iterations: cold {single['cold_em_iterations']}, warm {single['warm_em_iterations']}")
     print(json.dumps({"points": P, "single_thread": single, "default_threads": default}))

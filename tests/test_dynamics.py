@@ -248,7 +248,8 @@ def test_warm_start_continues_from_previous_parameters():
     np.testing.assert_allclose(mix.gmm.means_, ref.means_, atol=1e-8)
     np.testing.assert_allclose(mix.gmm.covariances_, ref.covariances_, atol=1e-8)
     # a warm refit on converged parameters stops almost at once
-    mix2 = GaussianMixturePrior(GMMPriorConfig(max_clusters=3, min_samples_per_cluster=10, tol=1e-6))
+    mix2 = GaussianMixturePrior(GMMPriorConfig(max_clusters=3, min_samples_per_cluster=10, tol=1e-6, max_iter=100),
+                                np.random.default_rng(1))
     cold = mix2.fit(pts)
     warm = mix2.fit(pts)
     assert cold.cold_start and not warm.cold_start and warm.em_iterations <= 2 < cold.em_iterations
@@ -337,7 +338,7 @@ def test_initial_state_distribution():
     # the model's x0 prior is the buffer's: identical x0 everywhere gives the floor
     Xs, Us, *_ = tv_linear_system(rng, N=10, T=5, dX=3, dU=1, noise=0.1)
     Xs[:, 0] = 0.5
-    model = DynamicsModel(DynamicsConfig(prior=small_prior_config(min_samples_per_cluster=10)))
+    model = DynamicsModel(DynamicsConfig(prior=small_prior_config(min_samples_per_cluster=10)), np.random.default_rng(0))
     dyn = model.update(Xs, Us)
     np.testing.assert_allclose(dyn.x0mu, 0.5)
     np.testing.assert_allclose(dyn.x0sigma, 1e-6 * np.eye(3), atol=1e-18)
@@ -399,6 +400,15 @@ def test_prior_beats_ridge_least_squares_on_peg_with_few_samples():
     model.prior.update(X_old, U_old)
     dyn = model.update(X, U)
     assert np.all(np.isfinite(dyn.Fm)) and np.all(np.linalg.eigvalsh(dyn.dyn_covar[:-1]) > 0)
+    # well-posed: the [x, u] block of the MAP covariance has full rank 33; the sample one has rank 4
+    z = np.swapaxes(transitions(X, U), 0, 1)
+
+    def rank(sigma):
+        xu = sigma[:, :33, :33]
+        return (np.linalg.eigvalsh(xu) > 1e-12 * np.abs(xu).max()).sum(-1)
+
+    assert rank(niw_map(z, model.prior.evaluate(X, U))[1]).min() == 33
+    assert rank(niw_map(z, None)[1]).max() <= 4
     e_prior = prediction_error(dyn, X_held, U_held)
     e_ridge = [prediction_error(r, X_held, U_held) for r in ridges]
     assert e_prior < 0.2 * min(e_ridge), (e_prior, e_ridge)

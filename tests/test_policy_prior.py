@@ -24,7 +24,7 @@ def test_recovers_time_varying_linear_policy_without_prior():
     pol_mu = np.einsum("tux,ntx->ntu", K, X) + k
     S = np.diag([0.3, 0.1])
     pol_sig = np.broadcast_to(S, (N, T, dU, dU))
-    lin = PolicyPriorGMM().fit(X, pol_mu, pol_sig)  # no mixture yet: ridge least squares
+    lin = PolicyPriorGMM(PolicyPriorConfig(), np.random.default_rng(0)).fit(X, pol_mu, pol_sig)  # no mixture yet: ridge least squares
     assert isinstance(lin, PolicyLinearization)
     pol_K, pol_k, pol_S = lin
     assert pol_K.shape == (T, dU, dX) and pol_k.shape == (T, dU) and pol_S.shape == (T, dU, dU)
@@ -72,7 +72,7 @@ def test_prior_recovers_linear_policy_from_fewer_samples_than_dimensions():
     assert prior.buffer_size == 20 and diag.clusters == 4 and not diag.cold_start
     pol_mu = policy_mean(X)
     with_prior = prior.fit(X, pol_mu, np.zeros((dU, dU)))
-    without = PolicyPriorGMM(cfg).fit(X, pol_mu, np.zeros((dU, dU)))
+    without = PolicyPriorGMM(cfg, np.random.default_rng(0)).fit(X, pol_mu, np.zeros((dU, dU)))
     err_prior = np.abs(with_prior.pol_K - K).max()
     err_ls = np.abs(without.pol_K - K).max()
     assert err_prior < 1e-4, err_prior

@@ -406,9 +406,10 @@ class GaussianMixturePrior:
     the mixture, at a group of points, into NIW hyperparameters.
     """
 
-    def __init__(self, config: GMMPriorConfig = GMMPriorConfig(), rng: np.random.Generator | None = None):
+    def __init__(self, config: GMMPriorConfig, rng: np.random.Generator):
+        """``rng`` seeds every cold start (``random_state`` of the k-means initialisation)."""
         self.config = config
-        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._rng = rng
         self.gmm: GaussianMixture | None = None
         self.points = 0
         self.diagnostics: MixtureDiagnostics | None = None
@@ -502,7 +503,7 @@ class GMMPrior:
     of the closed loop: the prior only sees arrays X [N, T(+1), dX] and U [N, T, dU].
     """
 
-    def __init__(self, config: GMMPriorConfig = GMMPriorConfig(), rng: np.random.Generator | None = None):
+    def __init__(self, config: GMMPriorConfig, rng: np.random.Generator):
         self.config = config
         self.mixture = GaussianMixturePrior(config, rng)
         self.X: np.ndarray | None = None
@@ -665,7 +666,8 @@ class DynamicsModel:
     per-step dynamics and returns them; ``diagnostics`` reports the last update.
     """
 
-    def __init__(self, config: DynamicsConfig = DynamicsConfig(), rng: np.random.Generator | None = None):
+    def __init__(self, config: DynamicsConfig, rng: np.random.Generator):
+        """``rng`` seeds the mixture's cold starts (unused when ``config.prior`` is None)."""
         self.config = config
         self.prior = GMMPrior(config.prior, rng) if config.prior is not None else None
         self.dynamics: LinearGaussianDynamics | None = None

@@ -30,7 +30,7 @@ from threadpoolctl import threadpool_limits
 from gps_idg import sampling
 from gps_idg.algorithms import costs as costs_lib
 from gps_idg.algorithms import cstep as cstep_lib
-from gps_idg.algorithms.dynamics import DynamicsConfig, DynamicsModel, LinearGaussianDynamics
+from gps_idg.algorithms.dynamics import DynamicsConfig, DynamicsModel, GMMPriorConfig, LinearGaussianDynamics
 from gps_idg.config import require
 from gps_idg.policies.linear_gaussian import InitLQRConfig, LinearGaussianPolicy, init_lqr
 from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig, SStepConfig
@@ -80,8 +80,9 @@ class GPSConfig:
     """Network architecture of the global policy (mdgps)."""
     sstep: SStepConfig = SStepConfig()
     """S-step settings (mdgps)."""
-    policy_prior: PolicyPriorConfig = PolicyPriorConfig()
-    """Policy-linearisation prior (mdgps)."""
+    policy_prior: PolicyPriorConfig = PolicyPriorConfig(gmm=GMMPriorConfig(max_clusters=20))
+    """Policy-linearisation prior (mdgps); at most 20 components, as in the original GPS peg
+    experiment (the seed paper's 40 components are the dynamics prior's)."""
     evaluate_every: int = 1
     """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
 

@@ -63,6 +63,8 @@ __all__ = [
     "initial_disturbance",
 ]
 
+_DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
+
 StepFn = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
 LinearizeFn = Callable[
     [np.ndarray, np.ndarray, np.ndarray | None],
@@ -342,6 +344,7 @@ def _optimise(
             un = np.empty_like(us)
             vn = None if vs is None else np.empty_like(vs)
             xn[0] = x0
+            finite = True
             for t in range(T):
                 dx = xn[t] - xs[t]
                 un[t] = us[t] + alpha * ku[t] + Ku[t] @ dx
@@ -349,8 +352,15 @@ def _optimise(
                     vn[t] = vs[t] + alpha * kv[t] + Kv[t] @ dx
                 elif vs is not None:
                     vn[t] = vs[t]
+                if not (np.abs(un[t]).max() < _DIVERGED
+                        and (vn is None or np.abs(vn[t]).max() < _DIVERGED)):
+                    finite = False  # diverged (or NaN): do not feed such actions to the model
+                    break
                 xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
-            Jn = float(cost.total(xn, un, vn))
+            if not finite:
+                continue
+            with np.errstate(over="ignore", invalid="ignore"):
+                Jn = float(cost.total(xn, un, vn))
             if not np.isfinite(Jn):
                 continue
             expected = alpha * dV0 + alpha**2 * dV1

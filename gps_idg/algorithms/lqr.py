@@ -86,12 +86,16 @@ class LinearGaussianGains:
     """Action precision [..., T, dU, dU], or None when ``pol_covar`` is given."""
 
 
+_BIG = 1e150  # trailing diagonal of the augmented Cholesky; it never enters the blocks we use
+
+
 @dataclasses.dataclass(frozen=True)
 class LQRResult:
     """Output of ``lqr_backward``. Shapes as in the module notation block.
 
-    ``pol_covar`` (inverse of the regularised Q_uu) and ``chol_pol_covar`` (its lower Cholesky
-    factor) are computed on first access, batched over all steps.
+    ``Vc``, ``Qtt``, ``Qt``, ``Quu``, ``dV``, ``pol_covar`` (inverse of the regularised Q_uu) and
+    ``chol_pol_covar`` (its lower Cholesky factor) are computed on first access, batched over
+    all steps, from the stored inputs and values (the time loop keeps only what it needs).
     """
 
     K: np.ndarray
@@ -102,27 +106,27 @@ class LQRResult:
     """Value Hessians [..., T+1, dX, dX] (index T: terminal value)."""
     Vx: np.ndarray
     """Value gradients [..., T+1, dX]."""
-    Vc: np.ndarray
-    """Value constants [..., T+1] (absent cost constants excluded)."""
-    Qtt: np.ndarray
-    """Q-function Hessians [..., T, dXU, dXU] (unregularised)."""
-    Qt: np.ndarray
-    """Q-function gradients [..., T, dXU]."""
-    Quu: np.ndarray
-    """Regularised Q_uu + reg I [..., T, dU, dU] (= inv_pol_covar), the matrix the gains solve with."""
     Quu_chol: np.ndarray
-    """Lower Cholesky factor of ``Quu`` [..., T, dU, dU] (identity where ``pd`` is False)."""
-    dV: np.ndarray
-    """Expected-change coefficients [..., T, 2]: [k' Q_u, 0.5 k' Q_uu k] per step."""
+    """Lower Cholesky factor L of the regularised Q_uu + reg I [..., T, dU, dU] (I where ``pd``
+    is False)."""
+    Linv_T: np.ndarray
+    """L^-T [..., T, dU, dU], so that pol_covar = Linv_T Linv_T'."""
     pd: np.ndarray
     """[..., T] bool: regularised Q_uu positive definite at that step."""
     reg: float
     """The control-space regulariser added to Q_uu."""
+    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    """The inputs (Fm, fv, Cm, cv), broadcast to the batch shape, for the lazy Q blocks."""
 
     @property
     def pd_ok(self) -> np.ndarray:
         """[...] bool: Q_uu positive definite at every step (the result is a valid solution)."""
         return np.all(self.pd, axis=-1)
+
+    @functools.cached_property
+    def Quu(self) -> np.ndarray:
+        """Regularised Q_uu + reg I [..., T, dU, dU] (= inv_pol_covar; I where ``pd`` is False)."""
+        return self.Quu_chol @ np.swapaxes(self.Quu_chol, -1, -2)
 
     @property
     def inv_pol_covar(self) -> np.ndarray:
@@ -130,11 +134,34 @@ class LQRResult:
         return self.Quu
 
     @functools.cached_property
+    def _q(self) -> tuple[np.ndarray, np.ndarray]:
+        return _q_all(self.problem, self.Vxx, self.Vx)
+
+    @property
+    def Qtt(self) -> np.ndarray:
+        """Q-function Hessians [..., T, dXU, dXU] (unregularised)."""
+        return self._q[0]
+
+    @property
+    def Qt(self) -> np.ndarray:
+        """Q-function gradients [..., T, dXU]."""
+        return self._q[1]
+
+    @functools.cached_property
+    def dV(self) -> np.ndarray:
+        """Expected-change coefficients [..., T, 2]: [k' Q_u, 0.5 k' Q_uu k] per step."""
+        dX = self.K.shape[-1]
+        return _expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
+
+    @functools.cached_property
+    def Vc(self) -> np.ndarray:
+        """Value constants [..., T+1] (absent cost constants excluded)."""
+        return _value_constants(self.problem[1], self.Vxx, self.Vx, self.dV)
+
+    @functools.cached_property
     def pol_covar(self) -> np.ndarray:
         """Inverse of the regularised Q_uu [..., T, dU, dU]."""
-        eye = np.broadcast_to(np.eye(self.Quu.shape[-1]), self.Quu.shape)
-        linv = np.linalg.solve(self.Quu_chol, eye)
-        return np.swapaxes(linv, -1, -2) @ linv
+        return self.Linv_T @ np.swapaxes(self.Linv_T, -1, -2)
 
     @functools.cached_property
     def chol_pol_covar(self) -> np.ndarray:
@@ -145,6 +172,33 @@ class LQRResult:
     def expected_reduction(self) -> np.ndarray:
         """[..., 2] sums of ``dV`` over time."""
         return self.dV.sum(axis=-2)
+
+
+def _q_all(problem, Vxx, Vx):
+    """Qtt [..., T, n, n] and Qt [..., T, n] of all steps at once from the values V_{t+1}."""
+    Fm, fv, Cm, cv = problem
+    Vn = Vxx[..., 1:, :, :]
+    Ft = np.swapaxes(Fm, -1, -2)
+    Qtt = Cm + Ft @ Vn @ Fm
+    Qt = cv + (Ft @ (Vx[..., 1:, :] + (Vn @ fv[..., None])[..., 0])[..., None])[..., 0]
+    return Qtt, Qt
+
+
+def _expected_change(k, Qw, Qww):
+    """[..., T, 2]: [k' Q_w, 0.5 k' Q_ww k]."""
+    d0 = np.einsum("...i,...i->...", k, Qw)
+    d1 = 0.5 * np.einsum("...i,...ij,...j->...", k, Qww, k)
+    return np.stack([d0, d1], axis=-1)
+
+
+def _value_constants(fv, Vxx, Vx, dV):
+    """Vc [..., T+1]: Vc_T = 0, Vc_t = Vc_{t+1} + fv'Vx' + 0.5 fv'Vxx' fv + dV0 + dV1."""
+    Vn = Vxx[..., 1:, :, :]
+    step = (np.einsum("...i,...i->...", fv, Vx[..., 1:, :])
+            + 0.5 * np.einsum("...i,...ij,...j->...", fv, Vn, fv) + dV.sum(-1))
+    Vc = np.zeros(step.shape[:-1] + (step.shape[-1] + 1,))
+    Vc[..., :-1] = np.cumsum(step[..., ::-1], axis=-1)[..., ::-1]
+    return Vc
 
 
 def _safe_cholesky(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,9 +218,112 @@ def _safe_cholesky(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return chol, ok
 
 
-def _cho_solve(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve (L L') x = rhs for batched lower L [B, n, n] and rhs [B, n, m]."""
-    return np.linalg.solve(np.swapaxes(chol, -1, -2), np.linalg.solve(chol, rhs))
+class _CholWithInverse:
+    """Batched lower Cholesky factor L of H [B, m, m] together with L^-T, in one LAPACK call.
+
+    The factor of the augmented matrix [[H, .], [I, s I]] (lower triangle only) is
+    [[L, 0], [L^-T, .]]: its lower-left block is I L^-T. The trailing s I block (s = 1e150) keeps
+    the whole matrix positive definite whenever H is and never enters L or L^-T. numpy's
+    batched cholesky is several times faster than its batched solve for these small sizes.
+    """
+
+    def __init__(self, B: int, m: int, sign: float = 1.0, shift: float = 0.0):
+        self.m = m
+        self.sign = sign
+        self.shift = shift * np.eye(m)
+        self.buf = np.zeros((B, 2 * m, 2 * m))
+        self.buf[:, m:, :m] = np.eye(m)
+        self.buf[:, np.arange(m, 2 * m), np.arange(m, 2 * m)] = _BIG
+        self.eye = np.eye(m)
+
+    def __call__(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Factor sign * H + shift I: (L, L^-T, None if all PD else ok [B]); failures get I."""
+        m = self.m
+        top = self.buf[:, :m, :m]
+        if self.sign < 0:
+            np.negative(H, out=top)
+        else:
+            top[...] = H
+        if self.shift.any():
+            top += self.shift
+        try:
+            F = np.linalg.cholesky(self.buf)
+            return F[:, :m, :m], F[:, m:, :m], None
+        except np.linalg.LinAlgError:
+            pass
+        F, ok = _safe_cholesky(self.buf)
+        F[~ok, :m, :m] = self.eye
+        F[~ok, m:, :m] = self.eye
+        return F[:, :m, :m], F[:, m:, :m], ok
+
+
+class _QStep:
+    """Q blocks of one step in reused contiguous buffers (writing into fresh memory is slow).
+
+    Returns (Qzz [B, n, n] = Cm + F' Vxx F, qz [B, n] = cv + F' (Vx + Vxx fv)), z = [x; w].
+    """
+
+    def __init__(self, B: int, n: int):
+        self.Qzz = np.empty((B, n, n))
+        self.qz = np.empty((B, n, 1))
+
+    def __call__(self, F, f, Cm, cv, Vxx, Vx):
+        Ft = np.swapaxes(F, -1, -2)
+        np.add(Cm, Ft @ (Vxx @ F), out=self.Qzz)
+        Vf = Vxx @ f[..., None]
+        Vf += Vx[..., None]
+        np.add(cv[..., None], Ft @ Vf, out=self.qz)
+        return self.Qzz, self.qz
+
+
+def _check_shapes(Fm, fv, Cm, cv):
+    *lead, T, dX, n = Fm.shape
+    if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, n, n) or cv.shape[-2:] != (T, n):
+        raise ValueError(
+            f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
+        )
+    lead = np.broadcast_shapes(tuple(lead), fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
+    B = int(np.prod(lead, dtype=int))
+
+    def flat(a, tail):
+        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
+
+    return lead, B, T, dX, n, (flat(Fm, (T, dX, n)), flat(fv, (T, dX)), flat(Cm, (T, n, n)),
+                               flat(cv, (T, n)))
+
+
+def _terminal_values(B, T, dX, lead, Vxx_final, Vx_final):
+    """Value arrays Vxx [B, T+1, dX, dX], Vx [B, T+1, dX] with the terminal value filled."""
+    Vxx = np.empty((B, T + 1, dX, dX))
+    Vx = np.empty((B, T + 1, dX))
+    if Vxx_final is None:
+        Vxx[:, T] = 0.0
+    else:
+        Vxx[:, T] = np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)),
+                                    lead + (dX, dX)).reshape(B, dX, dX)
+    if Vx_final is None:
+        Vx[:, T] = 0.0
+    else:
+        Vx[:, T] = np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX)
+    return Vxx, Vx
+
+
+def _policy_value(Qzz, qz, K, k, out_xx, out_x):
+    """Value of the policy w = K x + k in Q (Qzz [B, n, n], qz [B, n, 1], w = z[dX:]).
+
+    V2 = Qxx + K'Qww K + K'Qwx + Qxw K, V1 = Qx + K'Qww k + K'Qw + Qxw k, written to out_*.
+    """
+    dX = K.shape[-1]
+    Qww = Qzz[:, dX:, dX:]
+    Qwx = Qzz[:, dX:, :dX]
+    Qw = qz[:, dX:, 0]
+    Kt = np.swapaxes(K, -1, -2)
+    KtQwx = Kt @ Qwx
+    V2 = Qzz[:, :dX, :dX] + Kt @ (Qww @ K) + KtQwx + np.swapaxes(KtQwx, -1, -2)
+    out_xx[...] = 0.5 * (V2 + np.swapaxes(V2, -1, -2))
+    Qwwk = (Qww @ k[..., None])[..., 0]
+    out_x[...] = (qz[:, :dX, 0] + (Kt @ (Qwwk + Qw)[..., None])[..., 0]
+                  + (np.swapaxes(Qwx, -1, -2) @ k[..., None])[..., 0])
 
 
 def lqr_backward(
@@ -184,7 +341,8 @@ def lqr_backward(
     Args:
       Fm: dynamics matrices [..., T, dX, dXU].
       fv: dynamics offsets [..., T, dX].
-      Cm: cost Hessians [..., T, dXU, dXU] (symmetrised here).
+      Cm: cost Hessians [..., T, dXU, dXU], symmetric (not checked: an asymmetric Cm gives wrong
+        gains; ``sym`` symmetrises one).
       cv: cost gradients [..., T, dXU].
       reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
       Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
@@ -195,104 +353,58 @@ def lqr_backward(
       that step's gains are set to zero (its value is then that of u = 0, so the pass runs on
       with finite numbers), ``Quu``/``Quu_chol`` hold the identity there, and ``pd_ok`` is False
       for that batch entry: its gains are not a solution. Nothing is raised.
+
+    Implementation: per step one batched Cholesky of Q_uu that also yields L^-T
+    (``_CholWithInverse``); with Y = L^-1 [Q_ux, Q_u]: [K, k] = -L^-T Y and
+    Vxx = Q_xx - Y_x'Y_x, Vx = Q_x - Y_x'y_1 (symmetric by construction). Only the gains, the
+    values and the factors are stored in the loop (fresh memory is slow to touch).
     """
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
     cv = np.asarray(cv, dtype=float)
-    *lead, T, dX, dXU = Fm.shape
-    dU = dXU - dX
-    if dU <= 0:
+    if Fm.ndim < 3 or Fm.shape[-1] <= Fm.shape[-2]:
         raise ValueError(f"Fm must be [..., T, dX, dX+dU] with dU > 0, got {Fm.shape}")
-    lead = tuple(lead)
-    lead = np.broadcast_shapes(lead, fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
-    if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, dXU, dXU) or cv.shape[-2:] != (T, dXU):
-        raise ValueError(
-            f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
-        )
-    B = int(np.prod(lead, dtype=int))
-
-    def flat(a, tail):
-        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
-
-    Fm_b = flat(Fm, (T, dX, dXU))
-    fv_b = flat(fv, (T, dX))
-    Cm_b = flat(sym(Cm), (T, dXU, dXU))
-    cv_b = flat(cv, (T, dXU))
-
-    Vxx = np.zeros((B, T + 1, dX, dX))
-    Vx = np.zeros((B, T + 1, dX))
-    Vc = np.zeros((B, T + 1))
-    if Vxx_final is not None:
-        Vxx[:, T] = flat(sym(np.asarray(Vxx_final, dtype=float)), (dX, dX))
-    if Vx_final is not None:
-        Vx[:, T] = flat(np.asarray(Vx_final, dtype=float), (dX,))
-    Qtt = np.empty((B, T, dXU, dXU))
-    Qt = np.empty((B, T, dXU))
+    lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
+    dU = n - dX
+    Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
     K = np.empty((B, T, dU, dX))
     k = np.empty((B, T, dU))
-    Quu_reg = np.empty((B, T, dU, dU))
-    chol = np.empty((B, T, dU, dU))
-    dV = np.empty((B, T, 2))
-    pd = np.empty((B, T), dtype=bool)
-    eye_reg = reg * np.eye(dU)
-    ix, iu = slice(None, dX), slice(dX, None)
+    Lall = np.empty((B, T, dU, dU))
+    Litall = np.empty((B, T, dU, dU))
+    pd = np.ones((B, T), dtype=bool)
+    chol = _CholWithInverse(B, dU, shift=reg)
+    qstep = _QStep(B, n)
 
     for t in range(T - 1, -1, -1):
-        F = Fm_b[:, t]
-        Ft = np.swapaxes(F, -1, -2)
-        Vxx_n = Vxx[:, t + 1]
-        Vx_n = Vx[:, t + 1]
-        f = fv_b[:, t]
-        Vf = Vx_n + (Vxx_n @ f[..., None])[..., 0]
-        Q2 = Cm_b[:, t] + Ft @ Vxx_n @ F
-        Q2 = 0.5 * (Q2 + np.swapaxes(Q2, -1, -2))
-        Q1 = cv_b[:, t] + (Ft @ Vf[..., None])[..., 0]
-        Qtt[:, t] = Q2
-        Qt[:, t] = Q1
-        Quu = Q2[:, iu, iu]
-        Qux = Q2[:, iu, ix]
-        Qu = Q1[:, iu]
-        Qr = Quu + eye_reg if reg else Quu
-        L, ok = _safe_cholesky(Qr)
-        if not ok.all():
-            Qr = np.where(ok[:, None, None], Qr, np.eye(dU))
-        pd[:, t] = ok
-        Quu_reg[:, t] = Qr
-        chol[:, t] = L
-        rhs = np.concatenate([Qux, Qu[..., None]], axis=-1)
-        sol = -np.linalg.solve(Qr, rhs)
-        if not ok.all():
-            sol[~ok] = 0.0
-        Kt = sol[..., :dX]
-        kt = sol[..., dX]
-        K[:, t] = Kt
-        k[:, t] = kt
-        Qxu = Q2[:, ix, iu]
-        Kt_T = np.swapaxes(Kt, -1, -2)
-        Quu_k = (Quu @ kt[..., None])[..., 0]
-        if reg or not ok.all():
-            QuuK = Quu @ Kt
-            V2 = Q2[:, ix, ix] + Kt_T @ QuuK + Kt_T @ Qux + Qxu @ Kt
-            V1 = Q1[:, ix] + (Kt_T @ (Quu_k + Qu)[..., None])[..., 0] + (Qxu @ kt[..., None])[..., 0]
-        else:  # exact minimiser: the K' Q_uu K and K' Q_ux terms cancel
-            V2 = Q2[:, ix, ix] + Qxu @ Kt
-            V1 = Q1[:, ix] + (Qxu @ kt[..., None])[..., 0]
-        Vxx[:, t] = 0.5 * (V2 + np.swapaxes(V2, -1, -2))
-        Vx[:, t] = V1
-        d0 = np.einsum("bi,bi->b", kt, Qu)
-        d1 = 0.5 * np.einsum("bi,bi->b", kt, Quu_k)
-        dV[:, t, 0] = d0
-        dV[:, t, 1] = d1
-        Vc[:, t] = Vc[:, t + 1] + np.einsum("bi,bi->b", f, Vx_n + 0.5 * (Vxx_n @ f[..., None])[..., 0]) + d0 + d1
+        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[:, t + 1], Vx[:, t + 1])
+        L, Lit, ok = chol(Qzz[:, dX:, dX:])
+        R = np.concatenate([Qzz[:, dX:, :dX], qz[:, dX:]], axis=-1)  # [Qux Qu]  [B, dU, dX+1]
+        Y = np.swapaxes(Lit, -1, -2) @ R  # L^-1 [Qux Qu]
+        W = Lit @ Y
+        np.negative(W[:, :, :dX], out=K[:, t])
+        np.negative(W[:, :, dX], out=k[:, t])
+        if ok is not None:
+            pd[:, t] = ok
+            K[~ok, t] = 0.0
+            k[~ok, t] = 0.0
+        if reg or ok is not None:
+            _policy_value(Qzz, qz, K[:, t], k[:, t], Vxx[:, t], Vx[:, t])
+        else:
+            Yx = Y[:, :, :dX]
+            Z = np.swapaxes(Yx, -1, -2) @ Y  # [B, dX, dX+1]
+            np.subtract(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[:, t])
+            np.subtract(qz[:, :dX, 0], Z[:, :, dX], out=Vx[:, t])
+        Lall[:, t] = L
+        Litall[:, t] = Lit
 
     def unflat(a):
         return a.reshape(lead + a.shape[1:])
 
+    problem = tuple(unflat(a) for a in (Fm_b, fv_b, Cm_b, cv_b))
     return LQRResult(
-        K=unflat(K), k=unflat(k), Vxx=unflat(Vxx), Vx=unflat(Vx), Vc=unflat(Vc),
-        Qtt=unflat(Qtt), Qt=unflat(Qt), Quu=unflat(Quu_reg), Quu_chol=unflat(chol),
-        dV=unflat(dV), pd=unflat(pd), reg=float(reg),
+        K=unflat(K), k=unflat(k), Vxx=unflat(Vxx), Vx=unflat(Vx), Quu_chol=unflat(Lall),
+        Linv_T=unflat(Litall), pd=unflat(pd), reg=float(reg), problem=problem,
     )
 
 

@@ -80,7 +80,8 @@ class PolicyPriorGMM:
     linearises the policy at this iteration's samples.
     """
 
-    def __init__(self, config: PolicyPriorConfig = PolicyPriorConfig(), rng: np.random.Generator | None = None):
+    def __init__(self, config: PolicyPriorConfig, rng: np.random.Generator):
+        """``rng`` seeds the mixture's cold starts."""
         self.config = config
         self.mixture = GaussianMixturePrior(config.gmm, rng)
         self.X: np.ndarray | None = None

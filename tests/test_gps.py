@@ -1,0 +1,100 @@
+"""The GPS loop's own maths (cost expansion, final-cost folding) and learning on the real peg task."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gps_idg.algorithms import lqr
+from gps_idg.algorithms.dynamics import LinearGaussianDynamics
+from gps_idg.algorithms.gps import GPS, GPSConfig, Quadratic, expand_cost, fold_final_cost
+from gps_idg.policies.neural import SStepConfig
+from gps_idg.tasks import TaskConfig, build_cost, make_envs
+
+
+def _random_problem(rng, M=2, T=4, dX=3, dU=2):
+    Fm = 0.3 * rng.standard_normal((M, T, dX, dX + dU))
+    fv = rng.standard_normal((M, T, dX))
+    L = rng.standard_normal((M, T, dX + dU, dX + dU))
+    Cm = L @ np.swapaxes(L, -1, -2) + np.eye(dX + dU)
+    cv = rng.standard_normal((M, T, dX + dU))
+    B = rng.standard_normal((M, dX, dX))
+    A = B @ np.swapaxes(B, -1, -2)
+    b = rng.standard_normal((M, dX))
+    return Fm, fv, Cm, cv, A, b
+
+
+def test_folding_the_final_cost_equals_a_terminal_value():
+    rng = np.random.default_rng(0)
+    Fm, fv, Cm, cv, A, b = _random_problem(rng)
+    M, T, dX = fv.shape
+    dyn = LinearGaussianDynamics(Fm=Fm, fv=fv, dyn_covar=np.broadcast_to(0.1 * np.eye(dX), (M, T, dX, dX)).copy(),
+                                 x0mu=np.zeros((M, dX)), x0sigma=np.broadcast_to(np.eye(dX), (M, dX, dX)).copy())
+    q = Quadratic(Cm=Cm, cv=cv, cc=np.zeros((M, T)), A=A, b=b, c=np.zeros(M))
+    fCm, fcv, fcc = fold_final_cost(q, dyn)
+    folded = lqr.lqr_backward(Fm, fv, fCm, fcv)
+    terminal = lqr.lqr_backward(Fm, fv, Cm, cv, Vxx_final=A, Vx_final=b)
+    np.testing.assert_allclose(folded.K, terminal.K, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(folded.k, terminal.k, rtol=1e-10, atol=1e-12)
+    # the constant: E[0.5 x'Ax + b'x] under x = F z + f + w at a fixed z
+    z = rng.standard_normal((M, Fm.shape[-1]))
+    F, f, S = Fm[:, -1], fv[:, -1], dyn.dyn_covar[:, -1]
+    x = np.einsum("mij,mj->mi", F, z) + f
+    expected = 0.5 * np.einsum("mi,mij,mj->m", x, A, x) + np.einsum("mi,mi->m", b, x) + 0.5 * np.einsum("mij,mji->m", A, S)
+    got = (0.5 * np.einsum("mi,mij,mj->m", z, fCm[:, -1] - Cm[:, -1], z)
+           + np.einsum("mi,mi->m", z, fcv[:, -1] - cv[:, -1]) + fcc[:, -1])
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+
+def test_cost_expansion_is_exact_at_the_sample_and_second_order_nearby():
+    env = make_envs(TaskConfig(T=10), [0], seed=0)[0]
+    cost = build_cost(TaskConfig(T=10), env)
+    rng = np.random.default_rng(1)
+    X_all = env.x0 + 0.05 * rng.standard_normal((1, 1, 11, env.dX))
+    U = rng.standard_normal((1, 1, 10, env.dU))
+    run, fin = cost(X_all[0], U[0])
+    run = type(run)(**{k: getattr(run, k)[None] for k in ("l", "lx", "lu", "lxx", "luu", "lux")})
+    fin = type(fin)(**{k: getattr(fin, k)[None] for k in ("l", "lx", "lu", "lxx", "luu", "lux")})
+    q = expand_cost(run, fin, X_all, U)
+    z = np.concatenate([X_all[0, 0, :-1], U[0, 0]], axis=-1)
+    quad = 0.5 * np.einsum("ti,tij,tj->t", z, q.Cm[0], z) + np.einsum("ti,ti->t", z, q.cv[0]) + q.cc[0]
+    np.testing.assert_allclose(quad, run.l[0, 0], rtol=1e-9, atol=1e-9)
+    xT = X_all[0, 0, -1]
+    np.testing.assert_allclose(0.5 * xT @ q.A[0] @ xT + q.b[0] @ xT + q.c[0], fin.l[0, 0], rtol=1e-9)
+    # a small step: the model error is third order
+    errs = []
+    for h in (1e-3, 5e-4):
+        dz = h * rng.standard_normal(z.shape)
+        zz = z + dz
+        d2, _ = cost(np.concatenate([zz[None, :, : env.dX], X_all[0, :, -1:]], axis=1), zz[None, :, env.dX:])
+        model = 0.5 * np.einsum("ti,tij,tj->t", zz, q.Cm[0], zz) + np.einsum("ti,ti->t", zz, q.cv[0]) + q.cc[0]
+        errs.append(np.abs(model - d2.l[0]).max())
+    assert errs[1] < errs[0] / 4
+
+
+def test_gps_config_validation():
+    from gps_idg.config import ConfigError
+
+    with pytest.raises(ConfigError, match="num_samples"):
+        GPSConfig(num_samples=1)
+    with pytest.raises(ConfigError, match="init_step_mult"):
+        GPSConfig(init_step_mult=10.0)
+
+
+@pytest.mark.parametrize("algorithm", ["traj_opt", "mdgps"])
+def test_gps_improves_the_peg_cost(algorithm):
+    """A CI-sized run on the real task: the local controllers' cost falls, the KL meets its bound."""
+    sstep = SStepConfig(iterations=300)
+    cfg = GPSConfig(algorithm=algorithm, iterations=3, num_samples=4, sstep=sstep)
+    task = TaskConfig(T=30, heldout_conditions=(4,) if algorithm == "mdgps" else ())
+    gps = GPS(cfg, task, seed=0)
+    records = [gps.iteration() for _ in range(3)]
+    first, last = records[0]["cost_mean"], records[-1]["cost_mean"]
+    assert last < 0.6 * first, (first, last)
+    for r in records:
+        ok = np.abs(r["kl"] - r["epsilon"]) < 0.1 * r["epsilon"]
+        assert np.all(ok | (r["kl"] < r["epsilon"])), (r["kl"], r["epsilon"])
+    assert "train_success" in records[-1]
+    if algorithm == "mdgps":
+        assert len(records[-1]["heldout_success"]) == 1
+        assert np.all(np.isfinite(records[-1]["train_cost"]))

@@ -1,0 +1,89 @@
+"""The brittleness stage: gamma*, the chart and CSV on the real config, parallel equals serial,
+and the linear check of the method (critical gamma = squared H-infinity norm)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gps_idg import run
+from gps_idg.algorithms.robustness import closed_loop_hinf_sq, critical_gamma, gamma_star
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SMALL = [
+    "--set", "task.T=20",
+    "--set", "task.heldout_conditions=()",
+    "--set", "gps.iterations=2",
+    "--set", "gps.num_samples=3",
+    "--set", "gps.sstep.iterations=150",
+    "--set", "gps.dynamics.prior.max_clusters=4",
+    "--set", "gps.policy_prior.gmm.max_clusters=4",
+    "--set", "robustness.gammas=(1e-4, 1.0, 1e4)",
+    "--set", "robustness.adversary.iterations=2",
+    "--set", "robustness.adversary.num_samples=3",
+    "--set", "robustness.adversary.dynamics.prior.max_clusters=4",
+]
+
+
+def test_gamma_star_reads_the_accepted_tail():
+    assert gamma_star([1, 2, 3, 4], [False, False, True, True]) == 3
+    assert gamma_star([4, 1, 3, 2], [True, False, True, False]) == 3
+    assert gamma_star([1, 2, 3], [True, False, True]) == 3, "a lucky low gamma does not count"
+    assert gamma_star([1, 2], [False, False]) is None
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rob")
+    serial, parallel = root / "serial", root / "parallel"
+    assert run.main(["--quiet", str(ROOT / "experiments/peg_robust"), "--logdir", str(serial),
+                     "--workers", "1", *SMALL]) == 0
+    assert run.main(["--quiet", str(ROOT / "experiments/peg_robust"), "--logdir", str(parallel),
+                     "--workers", "2", *SMALL]) == 0
+    return serial, parallel
+
+
+def test_sweep_outputs(sweep):
+    serial, _ = sweep
+    rows = list(csv.DictReader((serial / "robustness.csv").open()))
+    assert [float(r["gamma"]) for r in rows] == [1e-4, 1.0, 1e4]
+    assert (serial / "robustness.png").stat().st_size > 10_000
+    res = json.loads((serial / "results.json").read_text())["robustness"]
+    for key in ("gammas", "per_gamma", "gamma_star", "robustness_margin", "nominal_cost", "largest_gamma_cost_ratio"):
+        assert key in res
+    per = res["per_gamma"]
+    # the adversary's effort falls as gamma grows, and at gamma = 1e4 the policy is unaffected
+    assert per[0]["effort"] > per[-1]["effort"]
+    assert per[0]["policy_cost"] >= per[-1]["policy_cost"] - 1e-6 * abs(per[-1]["policy_cost"])
+    assert abs(res["largest_gamma_cost_ratio"] - 1.0) < 0.1
+
+
+def test_parallel_equals_serial(sweep):
+    serial, parallel = sweep
+    a = json.loads((serial / "results.json").read_text())
+    b = json.loads((parallel / "results.json").read_text())
+    assert a["robustness"] == b["robustness"]
+    assert (serial / "robustness.csv").read_text() == (parallel / "robustness.csv").read_text()
+
+
+def test_critical_gamma_is_the_squared_hinf_norm():
+    rng = np.random.default_rng(0)
+    dX, dU, dV = 3, 2, 2
+    A = rng.standard_normal((dX, dX))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((dX, dU))
+    E = rng.standard_normal((dX, dV))
+    Q, R = np.eye(dX), 0.1 * np.eye(dU)
+    K = -0.1 * rng.standard_normal((dU, dX))
+    assert np.max(np.abs(np.linalg.eigvals(A + B @ K))) < 1
+    C = np.linalg.cholesky(Q + K.T @ R @ K).T  # C'C = Q + K'RK: the cost output
+    hinf = closed_loop_hinf_sq(A + B @ K, E, C)
+    short = critical_gamma(A, B, E, Q, R, K, T=5).gamma
+    long = critical_gamma(A, B, E, Q, R, K, T=400).gamma
+    assert short < long
+    assert abs(long / hinf - 1.0) < 0.05

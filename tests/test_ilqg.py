@@ -1,6 +1,5 @@
 """iLQG and iDG on LQ problems (one exact step), a pendulum swing-up and the youBot task."""
 
-import importlib.util
 
 import numpy as np
 import pytest
@@ -185,15 +184,39 @@ def test_idg_flags_gamma_below_critical():
     assert not res.saddle.all()
 
 
-def test_youbot_reaches_goal():
-    if importlib.util.find_spec("gps_idg.envs.youbot") is None:
-        pytest.skip("gps_idg.envs.youbot is not written yet")
-    from gps_idg.algorithms.ilqg import youbot_problem
+def youbot_runs(condition, gammas, schedule="paper"):
+    """iLQG and iDG on the youBot task: (env, ilqg result, {gamma: idg result})."""
+    from gps_idg import envs
+    from gps_idg.algorithms.costs import youbot_cost
 
-    for condition in (0, 1):
-        prob = youbot_problem(condition)
-        r = ilqg(prob.model, prob.cost(None), prob.x0, prob.us0, config=prob.config)
-        assert prob.distance(r.xs) < 0.1 and r.iterations <= 30
-        for gamma in (1.5, 10.0):
-            g = idg(prob.model, prob.cost(gamma), prob.x0, prob.us0, prob.vs0, config=prob.config)
-            assert prob.distance(g.xs) < 0.1 and g.iterations <= 30
+    env = envs.make("youbot", condition=condition)
+    model = Model.from_env(env)
+    cfg = TrajOptConfig(schedule=schedule, tol_rel=1e-4, max_iter=40, keep_history=True)
+    us0 = np.zeros((env.T, env.dU))
+    plain = ilqg(model, youbot_cost(env.goal), env.x0, us0, config=cfg)
+    # The paper's N(0, 2 I) initial disturbance pushes our 48 kg base tens of metres away;
+    # variance 0.02 (N m)^2 keeps the initial trajectory in the task's region (docs/idg.md).
+    v0 = initial_disturbance(np.random.default_rng(condition), env.T, env.dV, variance=0.02)
+    games = {g: idg(model, youbot_cost(env.goal, g), env.x0, us0, v0, config=cfg) for g in gammas}
+    return env, plain, games
+
+
+def first_within(env, res, radius=0.1):
+    """First iteration whose trajectory ends within radius of the goal (None if never)."""
+    for i, (xs, _, _) in enumerate(res.history):
+        if env.metrics(xs)["distance"] < radius:
+            return i
+    return None
+
+
+@pytest.mark.parametrize("condition", [0, 1])
+def test_youbot_reaches_goal(condition):
+    env, plain, games = youbot_runs(condition, (1.5, 10.0))
+    assert plain.converged and env.metrics(plain.xs)["success"]
+    assert first_within(env, plain) <= 6
+    for gamma, res in games.items():
+        assert res.converged, (gamma, res.reason)
+        assert env.metrics(res.xs)["success"], gamma
+        assert res.saddle.all(), gamma
+        assert first_within(env, res) <= 10
+        assert np.abs(res.vs).max() > 1e-3  # the adversary acts

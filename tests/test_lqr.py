@@ -119,7 +119,8 @@ def test_matches_reference_and_value_is_cost_to_go():
     np.testing.assert_allclose(res.Vx[0], Vx, atol=1e-10)
     x0 = rng.normal(size=5)
     J = rollout_cost(Fm, fv, Cm, cv, res.K, res.k, x0)
-    np.testing.assert_allclose(J, 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0], rtol=1e-10)
+    value = 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0]
+    np.testing.assert_allclose(J, value, rtol=1e-10)
     # Optimality: perturbing the controls can only increase the cost.
     for _ in range(5):
         J_p = rollout_cost(Fm, fv, Cm, cv, res.K, res.k + 0.1 * rng.normal(size=res.k.shape), x0)
@@ -144,7 +145,8 @@ def test_regularised_value_is_value_of_returned_gain():
     res = lqr_backward(Fm, fv, Cm, cv, reg=2.0)
     x0 = rng.normal(size=3)
     J = rollout_cost(Fm, fv, Cm, cv, res.K, res.k, x0)
-    np.testing.assert_allclose(J, 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0], rtol=1e-10)
+    value = 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0]
+    np.testing.assert_allclose(J, value, rtol=1e-10)
 
 
 def test_indefinite_quu_is_reported_not_raised():
@@ -211,8 +213,9 @@ def test_lqr_result_feeds_traj_kl():
     rng = np.random.default_rng(7)
     Fm, fv, Cm, cv = random_lq(rng, (), 10, 3, 2)
     res = lqr_backward(Fm, fv, Cm, cv)
-    mu, sigma = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv,
-                                 np.broadcast_to(1e-3 * np.eye(3), (10, 3, 3)), np.zeros(3), np.eye(3))
+    dyn_covar = np.broadcast_to(1e-3 * np.eye(3), (10, 3, 3))
+    mu, sigma = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv, dyn_covar, np.zeros(3),
+                                 np.eye(3))
     prev = (res.K, res.k + 0.1, res.pol_covar)
     kl = traj_kl(res, prev, mu, sigma)
     P = res.Quu

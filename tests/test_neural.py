@@ -166,3 +166,21 @@ def test_hand_written_gradients_match_autograd():
     torch.testing.assert_close(got_loss, loss.detach())
     for p, e in zip(pol.net.parameters(), expected):
         torch.testing.assert_close(p.grad, e, rtol=1e-5, atol=1e-6)
+
+
+def test_jacobian_matches_autograd():
+    """The analytic ReLU-MLP Jacobian (used by the adversary's cost model) equals torch's."""
+    import torch
+
+    from gps_idg.policies.neural import GaussianMLPPolicy
+
+    pol = GaussianMLPPolicy(5, 3, seed=1)
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((4, 6, 5))
+    pol.fit(X, rng.standard_normal((4, 6, 3)), np.broadcast_to(np.eye(3), (4, 6, 3, 3)), seed=0,
+            config=SStepConfig(iterations=20))
+    J = pol.jacobian(X)
+    assert J.shape == (4, 6, 3, 5)
+    flat = torch.from_numpy(X.reshape(-1, 5)).float()
+    ref = torch.func.vmap(torch.func.jacrev(pol.forward))(flat).detach().numpy().reshape(4, 6, 3, 5)
+    np.testing.assert_allclose(J, ref, rtol=1e-4, atol=1e-5)

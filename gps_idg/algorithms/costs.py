@@ -201,7 +201,9 @@ class CostTerm(abc.ABC):
     """Base of cost terms: ``term(x, u, v=None) -> CostDerivatives`` (module notation)."""
 
     @abc.abstractmethod
-    def __call__(self, x: np.ndarray, u: np.ndarray, v: np.ndarray | None = None) -> CostDerivatives:
+    def __call__(
+        self, x: np.ndarray, u: np.ndarray, v: np.ndarray | None = None
+    ) -> CostDerivatives:
         """Cost and derivatives of x [..., T, dX], u [..., T, dU], v [..., T, dV] or None."""
 
 

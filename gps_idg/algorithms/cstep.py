@@ -105,6 +105,9 @@ class NonPositiveDefiniteError(ValueError):
             "and the cost are reasonably well conditioned"
         )
 
+    def __reduce__(self):  # picklable across worker processes
+        return (type(self), (self.condition, self.eta))
+
 
 @dataclass(frozen=True)
 class StepSizeConfig:
@@ -169,6 +172,32 @@ def kl_augmented_cost(
     fCm = (Cm + eta[..., None, None, None] * PKLm) / denom[..., None, None, None]
     fcv = (cv + eta[..., None, None] * PKLv) / denom[..., None, None]
     return fCm, fcv
+
+
+def _relative_coordinates(
+    K: np.ndarray, k: np.ndarray, Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dynamics and cost in the coordinates [x; du] with u = K x + k + du (the reference's action).
+
+    With z = [x; u] = Tm [x; du] + c0, Tm = [[I, 0], [K, I]], c0 = [0; k]:
+    Fm' = Fm Tm, fv' = fv + Fm c0, Cm' = Tm' Cm Tm, cv' = Tm' (cv + Cm c0). In these coordinates
+    -log pbar(u|x) is 0.5 du' P du: the KL term has no x block, so the backward pass never
+    subtracts the large, nearly equal x-blocks K'PK of a confident reference (which at large eta
+    cancel to round-off and can break positive definiteness further back in time).
+    """
+    dU, dX = K.shape[-2:]
+    dXU = dX + dU
+    Tm = np.zeros(K.shape[:-2] + (dXU, dXU))
+    Tm[..., :dX, :dX] = np.eye(dX)
+    Tm[..., dX:, dX:] = np.eye(dU)
+    Tm[..., dX:, :dX] = K
+    c0 = np.concatenate([np.zeros(k.shape[:-1] + (dX,)), k], axis=-1)
+    Tt = np.swapaxes(Tm, -1, -2)
+    Fm_r = Fm @ Tm
+    fv_r = fv + np.einsum("...ij,...j->...i", Fm, c0)
+    Cm_r = lqr.sym(Tt @ Cm @ Tm)
+    cv_r = np.einsum("...ij,...j->...i", Tt, cv + np.einsum("...ij,...j->...i", Cm, c0))
+    return Fm_r, fv_r, Cm_r, cv_r
 
 
 def _precision_to_covar(chol_prec: np.ndarray) -> np.ndarray:
@@ -254,7 +283,11 @@ def kl_constrained_step(
         bad = ~np.isfinite(a.reshape(B, -1)).all(axis=1)
         if bad.any():
             raise ValueError(f"C-step: {name} is not finite for condition {int(np.flatnonzero(bad)[0])}")
-    PKLm, PKLv = _kl_terms(Kr, kr, Pr)
+    # The backward passes run relative to the reference (u = Kr x + kr + du), where the KL term is
+    # 0.5 du' Pr du; the gains are mapped back to absolute coordinates afterwards.
+    Fm_r, fv_r, Cm_r, cv_r = _relative_coordinates(Kr, kr, Fm, fv, Cm, cv)
+    PKLm = np.zeros((B, T, dXU, dXU))
+    PKLm[..., dX:, dX:] = Pr
     eps = flat(np.asarray(epsilon, dtype=np.float64), ()).copy()
     if np.any(eps <= 0):
         raise ValueError(f"epsilon must be positive, got {eps}")
@@ -273,12 +306,14 @@ def kl_constrained_step(
         while True:
             sub = idx[todo]
             e = eta_i[todo][:, None, None, None]
-            fCm = (Cm[sub] + e * PKLm[sub]) / (e + omega)
-            fcv = (cv[sub] + e[..., 0] * PKLv[sub]) / (e[..., 0] + omega)
-            res = lqr.lqr_backward(Fm[sub], fv[sub], fCm, fcv)
+            fCm = (Cm_r[sub] + e * PKLm[sub]) / (e + omega)
+            fcv = cv_r[sub] / (e[..., 0] + omega)
+            res = lqr.lqr_backward(Fm_r[sub], fv_r[sub], fCm, fcv)
             ok = res.pd_ok
             good = todo[ok]
-            K[good], k[good], chol[good] = res.K[ok], res.k[ok], res.Quu_chol[ok]
+            K[good] = Kr[idx[good]] + res.K[ok]
+            k[good] = kr[idx[good]] + res.k[ok]
+            chol[good] = res.Quu_chol[ok]
             todo = todo[~ok]
             if todo.size == 0:
                 return K, k, chol, eta_i, raised

@@ -20,8 +20,9 @@ the C-step sees folded into the last step through the fitted dynamics (`fold_fin
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
@@ -30,6 +31,7 @@ from threadpoolctl import threadpool_limits
 from gps_idg import sampling
 from gps_idg.algorithms import costs as costs_lib
 from gps_idg.algorithms import cstep as cstep_lib
+from gps_idg.algorithms.game_cstep import GameCStepConfig, GameCStepResult, kl_constrained_game_step
 from gps_idg.algorithms.dynamics import DynamicsConfig, DynamicsModel, GMMPriorConfig, LinearGaussianDynamics
 from gps_idg.config import require
 from gps_idg.policies.linear_gaussian import InitLQRConfig, LinearGaussianPolicy, init_lqr
@@ -49,11 +51,35 @@ __all__ = [
 
 
 @dataclass(frozen=True)
+class GameConfig:
+    """The adversary that robust MDGPS (mdgps_idg) plays against in its C-step."""
+
+    gamma: float = 1.0
+    """Penalty weight of the adversary's effort g(v) in the game's cost c - gamma g."""
+    penalty: Literal["quadratic", "cosh"] = "quadratic"
+    """g(v): 0.5 sum(wv v^2) or alpha^2 sum(cosh(wv v) - 1)."""
+    penalty_weights: tuple[float, ...] = ()
+    """wv; () uses the task's torque-cost weights (like the brittleness test's g)."""
+    init_std: float = 1.0
+    """Standard deviation of the first (zero-mean) adversary, in units of the disturbance scale."""
+    exploration_std: float = 0.3
+    """Standard deviation of the adversary's exploration after each game C-step (same units)."""
+    cstep: GameCStepConfig = GameCStepConfig()
+    """Dual search of the game C-step (its adversary_covar is set from exploration_std)."""
+
+    def __post_init__(self) -> None:
+        require(self.gamma > 0, "gamma", f"must be > 0, got {self.gamma}")
+        require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
+        require(self.exploration_std > 0, "exploration_std", f"must be > 0, got {self.exploration_std}")
+
+
+@dataclass(frozen=True)
 class GPSConfig:
     """Settings of the GPS loop (defaults: the peg-insertion MDGPS experiment)."""
 
-    algorithm: Literal["traj_opt", "mdgps"] = "mdgps"
-    """`traj_opt` trains local controllers only; `mdgps` also distils a network policy."""
+    algorithm: Literal["traj_opt", "mdgps", "mdgps_idg"] = "mdgps"
+    """`traj_opt` trains local controllers only; `mdgps` also distils a network policy;
+    `mdgps_idg` is robust MDGPS, whose C-step is the two-player game against an adversary."""
     iterations: int = 12
     """GPS iterations."""
     num_samples: int = 5
@@ -85,6 +111,8 @@ class GPSConfig:
     experiment (the seed paper's 40 components are the dynamics prior's)."""
     evaluate_every: int = 1
     """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
+    game: GameConfig = GameConfig()
+    """The adversary of the game C-step (mdgps_idg only)."""
 
     def __post_init__(self) -> None:
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
@@ -95,6 +123,21 @@ class GPSConfig:
         lo, hi = self.step.min_step_mult, self.step.max_step_mult
         require(lo <= self.init_step_mult <= hi, "init_step_mult",
                 f"must lie in [step.min_step_mult, step.max_step_mult] = [{lo}, {hi}]")
+
+
+def disturbance_scale(task: TaskConfig, given: tuple[float, ...], dV: int) -> np.ndarray:
+    """Per-dimension scale of v (N m): `given`, else the peg's joint torque scales PR2_GAINS, else ones."""
+    from gps_idg.tasks import PegCostConfig
+
+    if given:
+        scale = np.asarray(given, dtype=float)
+    elif isinstance(task.cost, PegCostConfig) and dV == PR2_GAINS.size:
+        scale = PR2_GAINS.copy()
+    else:
+        scale = np.ones(dV)
+    if scale.shape != (dV,):
+        raise ValueError(f"disturbance scale must have {dV} entries, got {scale.shape}")
+    return scale
 
 
 # --------------------------------------------------------------------------------------------
@@ -120,7 +163,8 @@ class Quadratic:
 
 def _constant(l: np.ndarray, g: np.ndarray, H: np.ndarray, z: np.ndarray) -> np.ndarray:
     """cc = l - g'z + 0.5 z'Hz: the constant of the expansion about z in absolute coordinates."""
-    return l - np.einsum("...i,...i->...", g, z) + 0.5 * np.einsum("...i,...ij,...j->...", z, H, z)
+    Hz = (H @ z[..., None])[..., 0]
+    return l + np.sum(z * (0.5 * Hz - g), axis=-1)
 
 
 def expand_cost(run: costs_lib.CostDerivatives, fin: costs_lib.CostDerivatives,
@@ -204,7 +248,7 @@ class LocalControllers:
         self.step_mult = np.full(M, float(init_step_mult))
         self.dynamics: LinearGaussianDynamics | None = None
         self.previous: _Previous | None = None
-        self.last: dict[str, np.ndarray] = {}
+        self.failed = np.zeros(M, dtype=bool)
 
     @property
     def M(self) -> int:
@@ -254,11 +298,61 @@ class LocalControllers:
         return out
 
     def c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray) -> cstep_lib.CStepResult:
-        """KL-constrained LQR on the fitted dynamics for every condition; updates the controllers."""
+        """KL-constrained LQR on the fitted dynamics for every condition; updates the controllers.
+
+        A condition whose C-step fails (Q_uu not positive definite up to max_eta: usually badly
+        conditioned or unstable fitted dynamics) keeps the reference controller for this
+        iteration (a step of KL 0), with a warning; `self.failed` marks those conditions.
+        """
         T = reference.T
         eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, T)
-        res = cstep_lib.kl_constrained_step(self.dynamics, Cm, cv, reference, eps, self.eta,
-                                            self.cstep_config)
+        try:
+            res = cstep_lib.kl_constrained_step(self.dynamics, Cm, cv, reference, eps, self.eta,
+                                                self.cstep_config)
+            self.failed = np.zeros(self.M, dtype=bool)
+        except cstep_lib.NonPositiveDefiniteError:
+            res = self._c_step_per_condition(reference, Cm, cv, eps)
+        self.controllers = res.policy
+        self.eta = np.asarray(res.eta, dtype=float)
+        return res
+
+    def _c_step_per_condition(self, reference, Cm, cv, eps) -> cstep_lib.CStepResult:
+        import warnings
+
+        results, failed = [], np.zeros(self.M, dtype=bool)
+        for m in range(self.M):
+            try:
+                results.append(cstep_lib.kl_constrained_step(
+                    self.dynamics_of(m), Cm[m], cv[m], reference[m], eps[m], self.eta[m], self.cstep_config))
+            except cstep_lib.NonPositiveDefiniteError as err:
+                warnings.warn(f"{err}; condition {m} keeps its reference controller this iteration",
+                              RuntimeWarning, stacklevel=3)
+                failed[m] = True
+                results.append(None)
+        self.failed = failed
+        T, dXU = Cm.shape[1], Cm.shape[-1]
+
+        def pick(name, m, fallback):
+            return getattr(results[m], name) if results[m] is not None else fallback
+
+        policies = [results[m].policy if results[m] is not None else reference[m] for m in range(self.M)]
+        return cstep_lib.CStepResult(
+            policy=LinearGaussianPolicy.stack(policies),
+            eta=np.array([pick("eta", m, self.cstep_config.max_eta) for m in range(self.M)], dtype=float),
+            kl=np.array([pick("kl", m, 0.0) for m in range(self.M)], dtype=float),
+            epsilon=np.asarray(eps, dtype=float),
+            iterations=np.array([pick("iterations", m, 0) for m in range(self.M)]),
+            converged=np.array([pick("converged", m, False) for m in range(self.M)]),
+            inactive=np.array([pick("inactive", m, False) for m in range(self.M)]),
+            mu=np.stack([pick("mu", m, np.full((T, dXU), np.nan)) for m in range(self.M)]),
+            sigma=np.stack([pick("sigma", m, np.full((T, dXU, dXU), np.nan)) for m in range(self.M)]),
+        )
+
+    def game_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray,
+                  config: GameCStepConfig) -> GameCStepResult:
+        """The KL-constrained game on the dynamics over [x, u, v]; updates the u controllers."""
+        eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, reference.T)
+        res = kl_constrained_game_step(self.dynamics, Cm, cv, reference, eps, self.eta, config)
         self.controllers = res.policy
         self.eta = np.asarray(res.eta, dtype=float)
         return res
@@ -388,7 +482,19 @@ class GPS:
         self.heldout_observation = (Observation.for_envs(task, self.heldout_envs)
                                     if self.heldout_envs else None)
         self.policy = None
-        if config.algorithm == "mdgps":
+        self.game = config.algorithm == "mdgps_idg"
+        self.adversary: LinearGaussianPolicy | None = None
+        if self.game:
+            self.dV = int(env0.dV)
+            scale = disturbance_scale(task, (), self.dV)
+            cov = np.broadcast_to(np.diag((config.game.init_std * scale) ** 2), (self.M, self.T, self.dV, self.dV))
+            self.adversary = LinearGaussianPolicy(np.zeros((self.M, self.T, self.dV, self.dX)),
+                                                  np.zeros((self.M, self.T, self.dV)), cov)
+            self.game_cstep = dataclasses.replace(
+                config.game.cstep, adversary_covar=float(np.mean((config.game.exploration_std * scale) ** 2)))
+            wv = penalty_weights(task, config.game, self.dV)
+            self.penalty = costs_lib.DisturbancePenalty(gamma=config.game.gamma, form=config.game.penalty, wv=wv)
+        if config.algorithm in ("mdgps", "mdgps_idg"):
             self.policy = GaussianMLPPolicy(self.observation.dO, self.dU, config.policy, seed=self.seed)
             self.policy_priors = [PolicyPriorGMM(config.policy_prior, rng=np.random.default_rng(self.rng.integers(2**63)))
                                   for _ in self.envs]
@@ -410,11 +516,15 @@ class GPS:
 
         return act
 
-    def _cost(self, cost_fns: Sequence[costs_lib.TrajectoryCost], X_all: np.ndarray, U: np.ndarray):
-        """Per-condition derivatives stacked to [M, N, T] (running) and [M, N] (final)."""
-        parts = [fn(X_all[m], U[m]) for m, fn in enumerate(cost_fns)]
+    def _cost(self, cost_fns: Sequence[costs_lib.TrajectoryCost], X_all: np.ndarray, U: np.ndarray,
+              V: np.ndarray | None = None):
+        """Per-condition derivatives stacked to [M, N, T] (running) and [M, N] (final); with V,
+        w.r.t. w = [u; v] and with the game's penalty -gamma g(v) added."""
+        parts = [fn(X_all[m], U[m], None if V is None else V[m]) for m, fn in enumerate(cost_fns)]
         run = _stack_derivatives([p[0] for p in parts])
         fin = _stack_derivatives([p[1] for p in parts])
+        if V is not None:
+            run = run + self.penalty(X_all[..., :-1, :], U, V)
         return run, fin
 
     def total_cost(self, cost_fns, samples: sampling.Samples) -> np.ndarray:
@@ -477,14 +587,16 @@ class GPS:
         itr, cfg, times = self.iteration_index, self.config, {}
         start = tic = time.perf_counter()
         sampled_from = self.local.controllers
-        samples = sampling.sample(self.envs, sampled_from, cfg.num_samples, self.rng, cfg.noise)
+        samples = sampling.sample(self.envs, sampled_from, cfg.num_samples, self.rng, cfg.noise,
+                                  adversary=self.adversary)
+        W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
 
-        logs = self.local.fit_dynamics(samples.X_all, samples.U)
+        logs = self.local.fit_dynamics(samples.X_all, W)
         times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
 
-        run, fin = self._cost(self.costs, samples.X_all, samples.U)
-        quad = expand_cost(run, fin, samples.X_all, samples.U)
+        run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
+        quad = expand_cost(run, fin, samples.X_all, W)
         Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
         sample_cost = self.total_cost(self.costs, samples).mean(axis=1)
 
@@ -500,9 +612,15 @@ class GPS:
             reference = sampled_from
 
         tic = time.perf_counter()
-        improvement = self.local.adjust_step(reference, Cm, cv, cc)
         step_mult = self.local.step_mult.copy()
-        res = self.local.c_step(reference, Cm, cv)
+        if self.game:  # the step-size rule is not defined for the game: step_mult stays fixed
+            improvement = {}
+            res = self.local.game_step(reference, Cm, cv, self.game_cstep)
+            self.adversary = res.adversary
+        else:
+            improvement = self.local.adjust_step(reference, Cm, cv, cc)
+            step_mult = self.local.step_mult.copy()
+            res = self.local.c_step(reference, Cm, cv)
         times["cstep"] = time.perf_counter() - tic
 
         if self.policy is not None:
@@ -524,10 +642,14 @@ class GPS:
             "step_mult": step_mult,
             "dual_iterations": np.asarray(res.iterations),
             "cstep_converged": np.asarray(res.converged),
+            "cstep_failed": self.local.failed.copy(),
             **{k.split("/")[1]: v for k, v in logs.items()},
             **{k.split("/")[1]: v for k, v in sstep_logs.items()},
             **evaluation,
         }
+        if self.game:
+            record["game_bounded"] = np.asarray(res.bounded)
+            record["adversary_mean_abs_v"] = float(np.abs(samples.V).mean())
         if improvement:
             record["predicted_improvement"] = improvement["predicted"]
             record["actual_improvement"] = improvement["actual"]
@@ -577,6 +699,8 @@ class GPS:
             "local": self.local.state_dict(),
             "history": self.history,
         }
+        if self.adversary is not None:
+            state["adversary"] = _policy_state(self.adversary)
         if self.policy is not None:
             state["policy"] = {k: v.clone() for k, v in self.policy.state_dict().items()}
             state["policy_priors"] = [
@@ -589,6 +713,8 @@ class GPS:
         _set_rng_state(self.rng, state["rng"])
         self.local.load_state_dict(state["local"])
         self.history = list(state["history"])
+        if "adversary" in state:
+            self.adversary = _policy_from(state["adversary"])
         if self.policy is not None:
             self.policy.load_state_dict(state["policy"])
             for prior, s in zip(self.policy_priors, state["policy_priors"]):
@@ -645,7 +771,7 @@ class AdversaryConfig:
     init_std: float = 1.0
     """Standard deviation of the initial zero-mean adversary, in units of `disturbance_scale`."""
     disturbance_scale: tuple[float, ...] = ()
-    """Per-dimension scale of v (N m); () uses the environment's `disturbance_scale` (or ones)."""
+    """Per-dimension scale of v (N m); () uses the peg's joint torque scales PR2_GAINS (else ones)."""
     penalty: Literal["quadratic", "cosh"] = "quadratic"
     """g(v): 0.5 sum(wv v^2), or alpha^2 (cosh(wv v) - 1) summed over entries."""
     penalty_weights: tuple[float, ...] = ()
@@ -666,8 +792,8 @@ class AdversaryConfig:
         require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
 
 
-def penalty_weights(task: TaskConfig, config: AdversaryConfig, dV: int) -> np.ndarray:
-    """wv of the disturbance penalty g (weighted like the torque cost unless set)."""
+def penalty_weights(task: TaskConfig, config: Any, dV: int) -> np.ndarray:
+    """wv of the disturbance penalty g (`config.penalty_weights`, else weighted like the torque cost)."""
     from gps_idg.tasks import PR2_GAINS, PegCostConfig
 
     if config.penalty_weights:
@@ -704,8 +830,7 @@ class Adversary:
         env0 = self.envs[0]
         self.T, self.dX, self.dU, self.dV = int(env0.T), int(env0.dX), int(env0.dU), int(env0.dV)
         self.rng = np.random.default_rng([int(seed), 2])
-        scale = np.asarray(config.disturbance_scale or getattr(env0, "disturbance_scale", np.ones(self.dV)),
-                           dtype=float)
+        scale = disturbance_scale(task, config.disturbance_scale, self.dV)
         M = len(self.envs)
         cov = np.broadcast_to(np.diag((config.init_std * scale) ** 2), (M, self.T, self.dV, self.dV))
         initial = LinearGaussianPolicy(np.zeros((M, self.T, self.dV, self.dX)), np.zeros((M, self.T, self.dV)), cov)
@@ -776,6 +901,7 @@ class Adversary:
                 "sample_objective": (cost - self.gamma * effort).mean(1),
                 "sample_policy_cost": cost.mean(1), "sample_effort": effort.mean(1),
                 "kl": np.asarray(res.kl), "eta": np.asarray(res.eta),
+                "cstep_failed": self.local.failed.copy(),
             }
         self.history.append(_jsonable(record))
         return record

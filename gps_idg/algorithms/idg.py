@@ -13,7 +13,8 @@ Cm, cv              [..., T, dZ, dZ], [..., T, dZ]   stage cost 0.5 z' Cm z + z'
                                                      the u player minimises, the v player maximises
 Qtt, Qt             [..., T, dZ, dZ], [..., T, dZ]   Q_t(z) = 0.5 z' Qtt z + z' Qt + const
 Ku, ku / Kv, kv     [..., T, dU|dV, dX], [..., T, dU|dV]
-                                                     saddle-point policies u = Ku x + ku, v = Kv x + kv
+                                                     saddle-point policies u = Ku x + ku,
+                                                     v = Kv x + kv
 Vxx, Vx, Vc         [..., T+1, dX, dX], [..., T+1, dX], [..., T+1]
                                                      game value V_t(x) = 0.5 x'Vxx x + x'Vx + Vc
 ==================  ===============================  ===========================================
@@ -50,17 +51,33 @@ policy pair:
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
-from gps_idg.algorithms.lqr import _safe_cholesky, lqr_backward, sym
+from gps_idg.algorithms.lqr import (
+    _batch_major,
+    _check_shapes,
+    _CholWithInverse,
+    _expected_change,
+    _policy_value,
+    _q_all,
+    _QStep,
+    _safe_cholesky,
+    _terminal_values,
+    _value_constants,
+    lqr_backward,
+)
 
 __all__ = ["GameResult", "game_backward", "critical_gamma", "CriticalGamma", "closed_loop_hinf_sq"]
 
 
 @dataclasses.dataclass(frozen=True)
 class GameResult:
-    """Output of ``game_backward``. Shapes in the module notation block."""
+    """Output of ``game_backward``. Shapes in the module notation block.
+
+    ``Vc``, ``Qtt``, ``Qt`` and ``dV`` are computed on first access, batched over all steps.
+    """
 
     Ku: np.ndarray
     """Minimiser feedback gains [..., T, dU, dX]."""
@@ -74,14 +91,6 @@ class GameResult:
     """Game value Hessians [..., T+1, dX, dX]."""
     Vx: np.ndarray
     """Game value gradients [..., T+1, dX]."""
-    Vc: np.ndarray
-    """Game value constants [..., T+1]."""
-    Qtt: np.ndarray
-    """Q Hessians [..., T, dZ, dZ] (unregularised)."""
-    Qt: np.ndarray
-    """Q gradients [..., T, dZ]."""
-    dV: np.ndarray
-    """[..., T, 2] coefficients of the expected change alpha dV0 + alpha^2 dV1 of a step alpha."""
     u_ok: np.ndarray
     """[..., T] bool: Quu + mu_u I positive definite."""
     v_ok: np.ndarray
@@ -90,6 +99,14 @@ class GameResult:
     """Regulariser added to Quu."""
     mu_v: float
     """Regulariser subtracted from Qvv."""
+    Fm: np.ndarray
+    """The input dynamics [..., T, dX, dX+dW] (broadcast to the batch shape; for the lazy Q)."""
+    fv: np.ndarray
+    """The input dynamics offsets [..., T, dX]."""
+    Cm: np.ndarray
+    """The input cost Hessians [..., T, dX+dW, dX+dW]."""
+    cv: np.ndarray
+    """The input cost gradients [..., T, dX+dW]."""
 
     @property
     def bounded(self) -> np.ndarray:
@@ -110,6 +127,32 @@ class GameResult:
     def k(self) -> np.ndarray:
         """Joint feedforward [..., T, dU+dV] = [ku; kv]."""
         return np.concatenate([self.ku, self.kv], axis=-1)
+
+    @functools.cached_property
+    def _q(self) -> tuple[np.ndarray, np.ndarray]:
+        return _q_all((self.Fm, self.fv, self.Cm, self.cv), self.Vxx, self.Vx)
+
+    @property
+    def Qtt(self) -> np.ndarray:
+        """Q Hessians [..., T, dZ, dZ] (unregularised)."""
+        return self._q[0]
+
+    @property
+    def Qt(self) -> np.ndarray:
+        """Q gradients [..., T, dZ]."""
+        return self._q[1]
+
+    @functools.cached_property
+    def dV(self) -> np.ndarray:
+        """[..., T, 2] coefficients of the expected change alpha dV0 + alpha^2 dV1 of a step
+        alpha: [kw' Q_w, 0.5 kw' Q_ww kw] with kw = [ku; kv] (includes ku' Q_uv kv)."""
+        dX = self.Ku.shape[-1]
+        return _expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
+
+    @functools.cached_property
+    def Vc(self) -> np.ndarray:
+        """Game value constants [..., T+1]."""
+        return _value_constants(self.fv, self.Vxx, self.Vx, self.dV)
 
     @property
     def expected_change(self) -> np.ndarray:
@@ -133,7 +176,7 @@ def game_backward(
 
     Args:
       Fm: dynamics [..., T, dX, dX+dU+dV]; fv: offsets [..., T, dX].
-      Cm: stage cost Hessians [..., T, dZ, dZ] (symmetrised here); cv: gradients [..., T, dZ].
+      Cm: stage cost Hessians [..., T, dZ, dZ], symmetric (not checked); cv: gradients [..., T, dZ].
       dU: size of the minimiser's control; dV = dZ - dX - dU >= 1.
       mu_u, mu_v: >= 0; Quu + mu_u I and Qvv - mu_v I are used in the solve.
       Vxx_final, Vx_final: terminal value [..., dX, dX], [..., dX] (default zero).
@@ -143,110 +186,83 @@ def game_backward(
       gains are set to zero there (the value is then that of u = 0, v = 0 at that step, so the
       pass runs on with finite numbers); the result of that batch entry is not a solution
       (``bounded_all`` False). Nothing is raised.
+
+    Implementation (the Schur-complement solution, by elimination): with Lv Lv' = -Qvv~ and
+    Yv = Lv^-1 [Qvx Qv], the maximised Q in (u, x) has u rows R~u = [Qux Qu] + Yv_u' Yv and
+    Hessian S_u = Quu~ + Yv_u'Yv_u (Yv_u = Lv^-1 Qvu); with Lu Lu' = S_u and Yu = Lu^-1 R~u:
+    [Ku ku] = -Lu^-T Yu, [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv), and Vxx = Qxx + Yv_x'Yv_x -
+    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three batched Cholesky factorisations per step
+    (Quu~ for the check, -Qvv~ and S_u with their inverses, ``lqr._CholWithInverse``).
     """
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
     cv = np.asarray(cv, dtype=float)
-    *lead, T, dX, dZ = Fm.shape
+    if Fm.ndim < 3:
+        raise ValueError(f"Fm must be [..., T, dX, dX+dU+dV], got {Fm.shape}")
+    dX, dZ = Fm.shape[-2:]
     dW = dZ - dX
     dV = dW - dU
     if dU < 1 or dV < 1:
         raise ValueError(f"need dU >= 1 and dV >= 1, got Fm {Fm.shape} with dU = {dU}")
-    if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, dZ, dZ) or cv.shape[-2:] != (T, dZ):
-        raise ValueError(
-            f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
-        )
     if mu_u < 0 or mu_v < 0:
         raise ValueError("mu_u and mu_v must be >= 0")
-    lead = np.broadcast_shapes(tuple(lead), fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
-    B = int(np.prod(lead, dtype=int))
-
-    def flat(a, tail):
-        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
-
-    Fm_b = flat(Fm, (T, dX, dZ))
-    fv_b = flat(fv, (T, dX))
-    Cm_b = flat(sym(Cm), (T, dZ, dZ))
-    cv_b = flat(cv, (T, dZ))
-
-    Vxx = np.zeros((B, T + 1, dX, dX))
-    Vx = np.zeros((B, T + 1, dX))
-    Vc = np.zeros((B, T + 1))
-    if Vxx_final is not None:
-        Vxx[:, T] = flat(sym(np.asarray(Vxx_final, dtype=float)), (dX, dX))
-    if Vx_final is not None:
-        Vx[:, T] = flat(np.asarray(Vx_final, dtype=float), (dX,))
-    Qtt = np.empty((B, T, dZ, dZ))
-    Qt = np.empty((B, T, dZ))
-    Kw = np.empty((B, T, dW, dX))
-    kw = np.empty((B, T, dW))
-    dVs = np.empty((B, T, 2))
-    u_ok = np.empty((B, T), dtype=bool)
-    v_ok = np.empty((B, T), dtype=bool)
-    reg = np.diag(np.r_[np.full(dU, float(mu_u)), np.full(dV, -float(mu_v))])
+    lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
+    Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
+    Kw = np.empty((T, B, dW, dX))
+    kw = np.empty((T, B, dW))
+    u_ok = np.ones((T, B), dtype=bool)
+    v_ok = np.ones((T, B), dtype=bool)
+    chol_v = _CholWithInverse(B, dV, sign=-1.0, shift=mu_v)  # -Qvv + mu_v I
+    chol_u = _CholWithInverse(B, dU, shift=mu_u)  # S_u + mu_u I
+    eye_u = float(mu_u) * np.eye(dU)
+    qstep = _QStep(B, n)
+    iu, iv = slice(dX, dX + dU), slice(dX + dU, n)
     use_reg = bool(mu_u or mu_v)
-    fallback = np.diag(np.r_[np.ones(dU), -np.ones(dV)])  # any invertible stand-in (gains zeroed)
-    ix, iw = slice(None, dX), slice(dX, None)
-    iu, iv = slice(0, dU), slice(dU, None)
+    x1 = np.r_[0:dX, n]  # the x and constant columns of the [x, u, v, 1] rows
 
     for t in range(T - 1, -1, -1):
-        F = Fm_b[:, t]
-        Ft = np.swapaxes(F, -1, -2)
-        Vxx_n = Vxx[:, t + 1]
-        Vx_n = Vx[:, t + 1]
-        f = fv_b[:, t]
-        Vf_n = (Vxx_n @ f[..., None])[..., 0]
-        Q2 = Cm_b[:, t] + Ft @ Vxx_n @ F
-        Q2 = 0.5 * (Q2 + np.swapaxes(Q2, -1, -2))
-        Q1 = cv_b[:, t] + (Ft @ (Vx_n + Vf_n)[..., None])[..., 0]
-        Qtt[:, t] = Q2
-        Qt[:, t] = Q1
-        Qww = Q2[:, iw, iw]
-        Qwx = Q2[:, iw, ix]
-        Qw = Q1[:, iw]
-        H = Qww + reg if use_reg else Qww
-        _, ok_u = _safe_cholesky(H[:, iu, iu])
-        _, ok_v = _safe_cholesky(-H[:, iv, iv])
-        u_ok[:, t] = ok_u
-        v_ok[:, t] = ok_v
-        ok = ok_u & ok_v
+        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[t + 1], Vx[t + 1])
+        _, ok_u = _safe_cholesky(Qzz[:, iu, iu] + eye_u if mu_u else Qzz[:, iu, iu])
+        _, Lvit, ok_v = chol_v(Qzz[:, iv, iv])
+        Yv = np.swapaxes(Lvit, -1, -2) @ np.concatenate([Qzz[:, iv, :], qz[:, iv]], axis=-1)
+        Yvu = Yv[:, :, iu]
+        Ru = np.concatenate([Qzz[:, iu, :], qz[:, iu]], axis=-1)
+        Ru += np.swapaxes(Yvu, -1, -2) @ Yv  # u rows of the v-maximised Q  [B, dU, n+1]
+        _, Luit, ok_s = chol_u(Ru[:, :, iu])
+        Yu = np.swapaxes(Luit, -1, -2) @ Ru
+        Wu = -(Luit @ Yu)  # [Ku . . ku] over the columns [x, u, v, 1]
+        Wv = Lvit @ (Yvu @ Wu + Yv)
+        Kw[t, :, :dU] = Wu[:, :, :dX]
+        kw[t, :, :dU] = Wu[:, :, n]
+        Kw[t, :, dU:] = Wv[:, :, :dX]
+        kw[t, :, dU:] = Wv[:, :, n]
+        ok = ok_u
+        if ok_v is not None:
+            v_ok[t] = ok_v
+            ok = ok & ok_v
+        if ok_s is not None:
+            ok = ok & ok_s
+        u_ok[t] = ok_u
         if not ok.all():
-            H = np.where(ok[:, None, None], H, fallback)
-        sol = -np.linalg.solve(H, np.concatenate([Qwx, Qw[..., None]], axis=-1))
-        if not ok.all():
-            sol[~ok] = 0.0
-        Kt = sol[..., :dX]
-        kt = sol[..., dX]
-        Kw[:, t] = Kt
-        kw[:, t] = kt
-        # Value of the joint policy w = Kt x + kt in Q (unregularised blocks): the same formula as
-        # the block-by-block recursion in the module docstring, written with the joint w block.
-        Kt_T = np.swapaxes(Kt, -1, -2)
-        Qxw = Q2[:, ix, iw]
-        Qww_k = (Qww @ kt[..., None])[..., 0]
+            Kw[t, ~ok] = 0.0
+            kw[t, ~ok] = 0.0
         if use_reg or not ok.all():
-            V2 = Q2[:, ix, ix] + Kt_T @ (Qww @ Kt) + Kt_T @ Qwx + Qxw @ Kt
-            V1 = Q1[:, ix] + (Kt_T @ (Qww_k + Qw)[..., None])[..., 0] + (Qxw @ kt[..., None])[..., 0]
-        else:  # exact stationary point: Qww K = -Qwx, so two of the terms cancel
-            V2 = Q2[:, ix, ix] + Qxw @ Kt
-            V1 = Q1[:, ix] + (Qxw @ kt[..., None])[..., 0]
-        Vxx[:, t] = 0.5 * (V2 + np.swapaxes(V2, -1, -2))
-        Vx[:, t] = V1
-        d0 = np.einsum("bi,bi->b", kt, Qw)
-        d1 = 0.5 * np.einsum("bi,bi->b", kt, Qww_k)
-        dVs[:, t, 0] = d0
-        dVs[:, t, 1] = d1
-        Vc[:, t] = Vc[:, t + 1] + np.einsum("bi,bi->b", f, Vx_n + 0.5 * Vf_n) + d0 + d1
+            _policy_value(Qzz, qz, Kw[t], kw[t], Vxx[t], Vx[t])
+        else:
+            Yvx, Yux = Yv[:, :, :dX], Yu[:, :, :dX]
+            Z = np.swapaxes(Yvx, -1, -2) @ Yv[:, :, x1]
+            Z -= np.swapaxes(Yux, -1, -2) @ Yu[:, :, x1]
+            np.add(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[t])
+            np.add(qz[:, :dX, 0], Z[:, :, dX], out=Vx[t])
 
-    def unflat(a):
-        return a.reshape(lead + a.shape[1:])
-
+    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
+    Kw = _batch_major(Kw, lead)
+    kw = _batch_major(kw, lead)
     return GameResult(
-        Ku=unflat(Kw[:, :, iu]), ku=unflat(kw[:, :, iu]),
-        Kv=unflat(Kw[:, :, iv]), kv=unflat(kw[:, :, iv]),
-        Vxx=unflat(Vxx), Vx=unflat(Vx), Vc=unflat(Vc), Qtt=unflat(Qtt), Qt=unflat(Qt),
-        dV=unflat(dVs), u_ok=unflat(u_ok), v_ok=unflat(v_ok), mu_u=float(mu_u), mu_v=float(mu_v),
+        Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:],
+        Vxx=_batch_major(Vxx, lead), Vx=_batch_major(Vx, lead), u_ok=_batch_major(u_ok, lead),
+        v_ok=_batch_major(v_ok, lead), mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
     )
 
 

@@ -61,6 +61,7 @@ __all__ = [
     "rollout",
     "fd_linearize",
     "initial_disturbance",
+    "lq_expansion",
 ]
 
 _DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
@@ -250,8 +251,19 @@ class _Schedule:
             self.mu = max(c.mu_min, self.mu * c.paper_decrease)
 
 
-def _expand(model, cost, xs, us, vs, game):
-    """Delta-coordinate LQ problem around a trajectory: (Fm, Cm, cv, final derivatives)."""
+def lq_expansion(
+    model: Model,
+    cost: TrajectoryCost,
+    xs: np.ndarray,
+    us: np.ndarray,
+    vs: np.ndarray | None,
+    game: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+    """The LQ problem around a trajectory in delta coordinates (the backward passes' input).
+
+    Returns (Fm [T, dX, dX+dW], Cm [T, dX+dW, dX+dW], cv [T, dX+dW], final derivatives at x_T),
+    with w = u (``game`` False; v, if given, is a fixed input) or w = [u; v]; fv = 0.
+    """
     fx, fu, fv = model.linearize(xs[:-1], us, vs)
     run, fin = cost(xs, us, vs)
     if not game:
@@ -296,7 +308,7 @@ def _optimise(
 
     while it < cfg.max_iter:
         if need_derivatives:
-            Fm, Cm, cv, fin = _expand(model, cost, xs, us, vs, game)
+            Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, game)
             need_derivatives = False
         zero_fv = np.zeros((T, dX))
         # Backward pass, raising mu until it succeeds.
@@ -398,7 +410,7 @@ def _optimise(
 
     saddle = None
     if game:
-        Fm, Cm, cv, fin = _expand(model, cost, xs, us, vs, game)
+        Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, game)
         plain = game_backward(Fm, np.zeros((T, dX)), Cm, cv, dU, Vxx_final=fin.lxx,
                               Vx_final=fin.lx)
         saddle = plain.bounded

@@ -115,8 +115,14 @@ class LQRResult:
     """[..., T] bool: regularised Q_uu positive definite at that step."""
     reg: float
     """The control-space regulariser added to Q_uu."""
-    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-    """The inputs (Fm, fv, Cm, cv), broadcast to the batch shape, for the lazy Q blocks."""
+    Fm: np.ndarray
+    """The input dynamics [..., T, dX, dX+dW] (broadcast to the batch shape; for the lazy Q)."""
+    fv: np.ndarray
+    """The input dynamics offsets [..., T, dX]."""
+    Cm: np.ndarray
+    """The input cost Hessians [..., T, dX+dW, dX+dW]."""
+    cv: np.ndarray
+    """The input cost gradients [..., T, dX+dW]."""
 
     @property
     def pd_ok(self) -> np.ndarray:
@@ -135,7 +141,7 @@ class LQRResult:
 
     @functools.cached_property
     def _q(self) -> tuple[np.ndarray, np.ndarray]:
-        return _q_all(self.problem, self.Vxx, self.Vx)
+        return _q_all((self.Fm, self.fv, self.Cm, self.cv), self.Vxx, self.Vx)
 
     @property
     def Qtt(self) -> np.ndarray:
@@ -156,7 +162,7 @@ class LQRResult:
     @functools.cached_property
     def Vc(self) -> np.ndarray:
         """Value constants [..., T+1] (absent cost constants excluded)."""
-        return _value_constants(self.problem[1], self.Vxx, self.Vx, self.dV)
+        return _value_constants(self.fv, self.Vxx, self.Vx, self.dV)
 
     @functools.cached_property
     def pol_covar(self) -> np.ndarray:
@@ -293,19 +299,28 @@ def _check_shapes(Fm, fv, Cm, cv):
 
 
 def _terminal_values(B, T, dX, lead, Vxx_final, Vx_final):
-    """Value arrays Vxx [B, T+1, dX, dX], Vx [B, T+1, dX] with the terminal value filled."""
-    Vxx = np.empty((B, T + 1, dX, dX))
-    Vx = np.empty((B, T + 1, dX))
+    """Time-major value arrays Vxx [T+1, B, dX, dX], Vx [T+1, B, dX], terminal value filled.
+
+    The time loop writes one contiguous [B, ...] slice per step; results are returned as
+    [B, T+1, ...] views (``_batch_major``).
+    """
+    Vxx = np.empty((T + 1, B, dX, dX))
+    Vx = np.empty((T + 1, B, dX))
     if Vxx_final is None:
-        Vxx[:, T] = 0.0
+        Vxx[T] = 0.0
     else:
-        Vxx[:, T] = np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)),
-                                    lead + (dX, dX)).reshape(B, dX, dX)
+        Vxx[T] = np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)),
+                                 lead + (dX, dX)).reshape(B, dX, dX)
     if Vx_final is None:
-        Vx[:, T] = 0.0
+        Vx[T] = 0.0
     else:
-        Vx[:, T] = np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX)
+        Vx[T] = np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX)
     return Vxx, Vx
+
+
+def _batch_major(a: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
+    """View of a time-major [T, B, ...] array as [*lead, T, ...] (no copy)."""
+    return np.swapaxes(a, 0, 1).reshape(lead + (a.shape[0],) + a.shape[2:])
 
 
 def _policy_value(Qzz, qz, K, k, out_xx, out_x):
@@ -368,43 +383,42 @@ def lqr_backward(
     lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
     dU = n - dX
     Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
-    K = np.empty((B, T, dU, dX))
-    k = np.empty((B, T, dU))
-    Lall = np.empty((B, T, dU, dU))
-    Litall = np.empty((B, T, dU, dU))
-    pd = np.ones((B, T), dtype=bool)
+    K = np.empty((T, B, dU, dX))
+    k = np.empty((T, B, dU))
+    Lall = np.empty((T, B, dU, dU))
+    Litall = np.empty((T, B, dU, dU))
+    pd = np.ones((T, B), dtype=bool)
     chol = _CholWithInverse(B, dU, shift=reg)
     qstep = _QStep(B, n)
 
     for t in range(T - 1, -1, -1):
-        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[:, t + 1], Vx[:, t + 1])
+        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[t + 1], Vx[t + 1])
         L, Lit, ok = chol(Qzz[:, dX:, dX:])
         R = np.concatenate([Qzz[:, dX:, :dX], qz[:, dX:]], axis=-1)  # [Qux Qu]  [B, dU, dX+1]
         Y = np.swapaxes(Lit, -1, -2) @ R  # L^-1 [Qux Qu]
         W = Lit @ Y
-        np.negative(W[:, :, :dX], out=K[:, t])
-        np.negative(W[:, :, dX], out=k[:, t])
+        np.negative(W[:, :, :dX], out=K[t])
+        np.negative(W[:, :, dX], out=k[t])
         if ok is not None:
-            pd[:, t] = ok
-            K[~ok, t] = 0.0
-            k[~ok, t] = 0.0
+            pd[t] = ok
+            K[t, ~ok] = 0.0
+            k[t, ~ok] = 0.0
         if reg or ok is not None:
-            _policy_value(Qzz, qz, K[:, t], k[:, t], Vxx[:, t], Vx[:, t])
+            _policy_value(Qzz, qz, K[t], k[t], Vxx[t], Vx[t])
         else:
             Yx = Y[:, :, :dX]
             Z = np.swapaxes(Yx, -1, -2) @ Y  # [B, dX, dX+1]
-            np.subtract(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[:, t])
-            np.subtract(qz[:, :dX, 0], Z[:, :, dX], out=Vx[:, t])
-        Lall[:, t] = L
-        Litall[:, t] = Lit
+            np.subtract(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[t])
+            np.subtract(qz[:, :dX, 0], Z[:, :, dX], out=Vx[t])
+        Lall[t] = L
+        Litall[t] = Lit
 
-    def unflat(a):
-        return a.reshape(lead + a.shape[1:])
-
-    problem = tuple(unflat(a) for a in (Fm_b, fv_b, Cm_b, cv_b))
+    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
     return LQRResult(
-        K=unflat(K), k=unflat(k), Vxx=unflat(Vxx), Vx=unflat(Vx), Quu_chol=unflat(Lall),
-        Linv_T=unflat(Litall), pd=unflat(pd), reg=float(reg), problem=problem,
+        K=_batch_major(K, lead), k=_batch_major(k, lead), Vxx=_batch_major(Vxx, lead),
+        Vx=_batch_major(Vx, lead), Quu_chol=_batch_major(Lall, lead),
+        Linv_T=_batch_major(Litall, lead), pd=_batch_major(pd, lead), reg=float(reg),
+        Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
     )
 
 
@@ -495,7 +509,9 @@ def _expected_loglik(K, k, prec, logdet_cov, mu, sigma):
     return -0.5 * quad - 0.5 * logdet_cov
 
 
-def traj_kl(new: Any, prev: Any, mu: np.ndarray, sigma: np.ndarray, *, clip: bool = True) -> np.ndarray:
+def traj_kl(
+    new: Any, prev: Any, mu: np.ndarray, sigma: np.ndarray, *, clip: bool = True
+) -> np.ndarray:
     """Per-step KL divergence between two linear-Gaussian controllers under given marginals.
 
     kl_t = E_{[x;u] ~ N(mu_t, sigma_t)} [log p_new(u | x) - log p_prev(u | x)], GPS's
@@ -506,7 +522,8 @@ def traj_kl(new: Any, prev: Any, mu: np.ndarray, sigma: np.ndarray, *, clip: boo
     Args:
       new, prev: controllers: ``(K, k, pol_covar)`` tuples, or objects with ``K``, ``k`` and
         ``inv_pol_covar`` (used if present and not None) or ``pol_covar`` (LQRResult,
-        LinearGaussianGains, policy objects). Shapes [..., T, dU, dX], [..., T, dU], [..., T, dU, dU].
+        LinearGaussianGains, policy objects). Shapes [..., T, dU, dX], [..., T, dU],
+        [..., T, dU, dU].
       mu, sigma: state-action marginals [..., T, dXU], [..., T, dXU, dXU].
       clip: clip negative values (rounding) at zero, as GPS does.
 

@@ -94,19 +94,13 @@ def gamma_star(gammas: Sequence[float], ok: Sequence[bool]) -> float | None:
 
 def _policy_tools(policy: Any, observation: Any):
     """(act, jacobian) of a frozen network policy on states (through the observation map)."""
-    import torch
-
     J_obs = observation.jacobian()  # [dO, dX]
 
     def act(t: int, x: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
         return policy.act(t, observation(x), None)
 
     def jacobian(X: np.ndarray) -> np.ndarray:
-        obs = observation(X)
-        flat = torch.from_numpy(np.ascontiguousarray(obs.reshape(-1, obs.shape[-1]), dtype=np.float32))
-        with torch.no_grad():
-            J = torch.func.vmap(torch.func.jacrev(policy.forward))(flat).numpy().astype(np.float64)
-        return (J @ J_obs).reshape(X.shape[:-1] + (policy.dU, X.shape[-1]))
+        return policy.jacobian(observation(X)) @ J_obs
 
     return act, jacobian
 

@@ -233,6 +233,29 @@ class GaussianMLPPolicy(nn.Module):
         covar = np.broadcast_to(np.diag(self.var.numpy()), mean.shape + (self.dU,)).copy()
         return mean, covar
 
+    def jacobian(self, X: np.ndarray) -> np.ndarray:
+        """d mu / d x [..., dU, dX] at raw states X [..., dX] (exact for the ReLU MLP, float64).
+
+        Chains the layers' weights through the ReLU masks and the input normalisation:
+        J = W_L D_{L-1} W_{L-1} ... D_1 W_1 diag(1 / obs_std).
+        """
+        X = np.asarray(X, dtype=np.float64)
+        lead = X.shape[:-1]
+        h = (X.reshape(-1, self.dX) - self.obs_mean.double().numpy()) / self.obs_std.double().numpy()
+        J = np.broadcast_to(np.diag(1.0 / self.obs_std.double().numpy()), (h.shape[0], self.dX, self.dX))
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                W = layer.weight.detach().double().numpy()
+                h = h @ W.T + layer.bias.detach().double().numpy()
+                J = W @ J
+            elif isinstance(layer, nn.ReLU):
+                mask = h > 0
+                h = h * mask
+                J = J * mask[:, :, None]
+            else:
+                raise TypeError(f"jacobian supports Linear and ReLU layers, not {type(layer).__name__}")
+        return J.reshape(lead + (self.dU, self.dX))
+
     # ------------------------------------------------------------------ S-step
     def fit(
         self,

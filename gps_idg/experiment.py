@@ -4,6 +4,7 @@ Stages (each present when its config section is set):
 
 1. `gps`: train local controllers (traj_opt) or a network policy (mdgps) with GPS;
 2. `robustness`: hold the trained policy fixed and sweep gamma with a trained adversary;
+3. `trajopt`: model-based iLQG / iDG runs and their closed-loop evaluation (youBot).
 
 The results of every stage go into `results.json` under the stage's name (keys documented in
 `docs/results.md`), and a short `summary`. Wall times are kept out of `results.json` (so two runs
@@ -24,6 +25,7 @@ from gps_idg.config import require, to_text_table
 from gps_idg.algorithms.gps import GPS, GPSConfig
 from gps_idg.algorithms.robustness import RobustnessConfig, run_sweep
 from gps_idg.tasks import TaskConfig
+from gps_idg.trajopt import TrajOptStageConfig, run_trajopt
 
 __all__ = ["ExperimentConfig", "run_experiment", "train_gps"]
 
@@ -40,6 +42,8 @@ class ExperimentConfig:
     """The GPS stage, or None to skip it."""
     robustness: RobustnessConfig | None = None
     """The gamma sweep against the trained (or loaded) policy, or None."""
+    trajopt: TrajOptStageConfig | None = None
+    """Model-based iLQG / iDG runs (youBot), or None."""
     seed: int = 0
     """Seed of every random draw of the run."""
     workers: int = 1
@@ -48,8 +52,8 @@ class ExperimentConfig:
     def __post_init__(self) -> None:
         require(bool(self.name), "name", "must not be empty")
         require(self.workers >= 1, "workers", f"must be >= 1, got {self.workers}")
-        require(self.gps is not None or self.robustness is not None,
-                "gps", "an experiment needs at least one stage (gps or robustness)")
+        require(self.gps is not None or self.robustness is not None or self.trajopt is not None,
+                "gps", "an experiment needs at least one stage (gps, robustness or trajopt)")
 
 
 def _progress(total: int, desc: str, enabled: bool, initial: int = 0):
@@ -135,6 +139,8 @@ def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool = False
             gps = train_gps(config, run_dir, monitor, resume, progress, results, timings)
         if config.robustness is not None:
             results["robustness"] = run_sweep(config, gps, run_dir, monitor, resume, progress, timings)
+        if config.trajopt is not None:
+            results["trajopt"] = run_trajopt(config, run_dir, monitor, progress, timings)
         results["summary"] = summarise(results)
         timings["total"] = time.perf_counter() - start
         checkpoint.atomic_write_json(results_path, results)
@@ -151,6 +157,8 @@ def summarise(results: dict) -> dict:
     for key in ("train_success_rate", "heldout_success_rate", "first_full_success_iteration"):
         if key in final:
             out[f"gps_{key}"] = final[key]
+    if results.get("trajopt", {}).get("summary"):
+        out["trajopt"] = results["trajopt"]["summary"]
     rob = results.get("robustness")
     if rob:
         out["gamma_star"] = rob.get("gamma_star")

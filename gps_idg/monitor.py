@@ -63,6 +63,15 @@ TAGS: dict[str, str] = {
     # Trajectory optimisation (iLQG / iDG), x-axis: solver iteration.
     "trajopt_{g}/cost": "solver objective per iteration for one run (g names the run)",
     "trajopt_{g}/regularisation": "regularisation mu per iteration for one run",
+    "trajopt_{g}/solver_time": "wall time (s) of the solver run g (one value, step 0)",
+    # Trajopt stage summary per goal m (x-axis: index of gamma in the stage's sweep, config order).
+    "trajopt/log10_gamma": "log10 of the gamma at this sweep index (trajopt stage)",
+    "trajopt/idg_final_distance_goal_{m}": "final distance (m) of the iDG solution (with its adversary) on goal m",
+    "trajopt/idg_iterations_goal_{m}": "iterations of the iDG run on goal m",
+    "trajopt/attack_final_distance_ilqg_goal_{m}": "final distance (m) of the iLQG controller under this gamma's trained adversary, goal m",
+    "trajopt/attack_final_distance_idg_goal_{m}": "final distance (m) of this gamma's iDG controller under its trained adversary, goal m",
+    "trajopt/attack_cost_ilqg_goal_{m}": "task cost (pose + control) of the iLQG controller under this gamma's adversary, goal m",
+    "trajopt/attack_cost_idg_goal_{m}": "task cost of this gamma's iDG controller under its adversary, goal m",
 }
 
 

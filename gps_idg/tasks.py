@@ -58,26 +58,29 @@ class PegCostConfig:
 
 @dataclass(frozen=True)
 class NavigationCostConfig:
-    """The youBot cost of the seed paper: smooth-abs pose cost plus cosh control cost."""
+    """The youBot cost of the seed paper, scaled for our model (docs/idg.md, "youBot costs"):
+    sqrt(alpha + dq' diag(wx) dq) on the pose plus alpha_u^2 sum_i (cosh(wu_i u_i) - 1)."""
 
     state_weights: tuple[float, float, float] = (1.0, 1.0, 0.8)
     """wx on the pose error [x, y, theta]."""
     state_alpha: float = 1e-4
-    """alpha of sqrt(alpha + dx' diag(wx) dx) (m^2)."""
+    """alpha of sqrt(alpha + dq' diag(wx) dq) (m^2)."""
     velocity_weight: float = 0.0
     """Optional quadratic weight on the base velocities (0 in the paper)."""
-    control_alpha: float = 1e-4
-    """alpha of the control cost alpha^2 (cosh(wu' u) - 1) ... see control_form."""
+    control_alpha: float = 0.1**0.5
+    """alpha_u of the control cost (the paper's 1e-4 makes it negligible in our model)."""
     control_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     """wu of the cosh control cost."""
-    control_scale: float = 1.0
-    """Multiplier of the control cost term."""
-    final_multiplier: float = 1.0
-    """Multiplier of the pose cost at the final state x_T."""
+    control_elementwise: bool = True
+    """Per-wheel cosh terms (the paper's cosh(wu'u) has a rank-one Hessian: Q_uu is singular
+    along the wheel torques that produce no force)."""
+    final_multiplier: float = 0.0
+    """Weight of the pose cost at the final state x_T (0: running cost only, as the paper)."""
 
     def __post_init__(self) -> None:
         require(self.state_alpha > 0, "state_alpha", f"must be > 0, got {self.state_alpha}")
         require(self.control_alpha > 0, "control_alpha", f"must be > 0, got {self.control_alpha}")
+        require(self.final_multiplier >= 0, "final_multiplier", f"must be >= 0, got {self.final_multiplier}")
 
 
 @dataclass(frozen=True)
@@ -135,13 +138,15 @@ def _navigation_cost(cfg: NavigationCostConfig, env: Any) -> costs.TrajectoryCos
     goal = np.asarray(env.goal, dtype=float)
     pose = costs.SmoothAbsStateCost(target=goal, wx=np.asarray(cfg.state_weights), alpha=cfg.state_alpha,
                                     index=(0, 1, 2))
-    control = costs.CoshControlCost(alpha=cfg.control_alpha, wu=np.asarray(cfg.control_weights))
-    running = [("pose", pose, 1.0), ("control", control, cfg.control_scale)]
-    final = [("pose", pose, cfg.final_multiplier)]
+    control = costs.CoshControlCost(alpha=cfg.control_alpha, wu=np.asarray(cfg.control_weights),
+                                    elementwise=cfg.control_elementwise)
+    running = [("pose", pose, 1.0), ("control", control, 1.0)]
+    final = [("pose", pose, cfg.final_multiplier)] if cfg.final_multiplier > 0 else []
     if cfg.velocity_weight > 0:
         vel = costs.StateQuadraticCost(target=np.zeros(3), wx=cfg.velocity_weight, index=(3, 4, 5))
         running.append(("velocity", vel, 1.0))
-        final.append(("velocity", vel, 1.0))
+        if cfg.final_multiplier > 0:
+            final.append(("velocity", vel, cfg.final_multiplier))
     return costs.TrajectoryCost(running=costs.CostSum(*running), final=costs.CostSum(*final))
 
 

@@ -118,7 +118,7 @@ def test_failed_c_step_keeps_the_reference_controller():
     local.dynamics = LinearGaussianDynamics(
         Fm=Fm, fv=fv, dyn_covar=np.broadcast_to(0.01 * np.eye(dX), (M, T, dX, dX)).copy(),
         x0mu=np.zeros((M, dX)), x0sigma=np.broadcast_to(np.eye(dX), (M, dX, dX)).copy())
-    with pytest.warns(RuntimeWarning, match="condition 1 keeps its reference"):
+    with pytest.warns(RuntimeWarning, match="condition 1: Q_uu is not positive definite"):
         res = local.c_step(ref, Cm, cv)
     assert local.failed.tolist() == [False, True]
     np.testing.assert_array_equal(local.controllers.K[1], ref.K[1])

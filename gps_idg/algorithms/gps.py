@@ -62,6 +62,8 @@ class GameConfig:
     """wv; () uses the task's torque-cost weights (like the brittleness test's g)."""
     init_std: float = 1.0
     """Standard deviation of the first (zero-mean) adversary, in units of the disturbance scale."""
+    max_disturbance: float = 10.0
+    """Bound on |v_i| in units of the disturbance scale (0: unbounded)."""
     exploration_std: float = 0.3
     """Standard deviation of the adversary's exploration after each game C-step (same units)."""
     cstep: GameCStepConfig = GameCStepConfig()
@@ -96,8 +98,11 @@ class GPSConfig:
     """The dual search on eta."""
     noise: NoiseConfig = NoiseConfig()
     """Exploration noise of the local controllers."""
+    init_mode: Literal["lqr", "gaussian"] = "lqr"
+    """Initial local controllers: `lqr` holds x0 by LQR on guessed double-integrator dynamics
+    (needs dX >= 2 dU: the arm); `gaussian` is zero-mean noise of variance init.init_var."""
     init: InitLQRConfig = InitLQRConfig()
-    """The initial LQR controller on guessed double-integrator dynamics."""
+    """The initial LQR controller on guessed double-integrator dynamics (and init_var)."""
     init_gains: tuple[float, ...] = tuple(float(g) for g in 1.0 / PR2_GAINS)
     """Guessed acceleration per unit action of the double integrator (peg: 1 / PR2_GAINS)."""
     dynamics: DynamicsConfig = DynamicsConfig()
@@ -325,7 +330,8 @@ class LocalControllers:
                 results.append(cstep_lib.kl_constrained_step(
                     self.dynamics_of(m), Cm[m], cv[m], reference[m], eps[m], self.eta[m], self.cstep_config))
             except cstep_lib.NonPositiveDefiniteError as err:
-                warnings.warn(f"{err}; condition {m} keeps its reference controller this iteration",
+                warnings.warn(f"condition {m}: Q_uu is not positive definite even at eta = {err.eta:.3g}"
+                              " (max_eta); it keeps its reference controller this iteration",
                               RuntimeWarning, stacklevel=3)
                 failed[m] = True
                 results.append(None)
@@ -474,8 +480,13 @@ class GPS:
         self.T, self.dX, self.dU = int(env0.T), int(env0.dX), int(env0.dU)
         self.rng = np.random.default_rng([self.seed, 1])
         x0 = np.stack([env.x0 for env in self.envs])
-        gains = np.asarray(config.init_gains, dtype=float)
-        initial = init_lqr(x0, self.dU, self.T, float(env0.dt), gains, config.init)
+        if config.init_mode == "lqr":
+            gains = np.asarray(config.init_gains, dtype=float)
+            initial = init_lqr(x0, self.dU, self.T, float(env0.dt), gains, config.init)
+        else:
+            initial = LinearGaussianPolicy(np.zeros((self.M, self.T, self.dU, self.dX)), np.zeros((self.M, self.T, self.dU)),
+                                           np.broadcast_to(config.init.init_var * np.eye(self.dU),
+                                                           (self.M, self.T, self.dU, self.dU)))
         self.local = LocalControllers(initial, config.dynamics, self.rng, config.kl_step, config.init_eta,
                                       config.init_step_mult, config.step, config.cstep)
         self.observation = Observation.for_envs(task, self.envs)
@@ -487,6 +498,7 @@ class GPS:
         if self.game:
             self.dV = int(env0.dV)
             scale = disturbance_scale(task, (), self.dV)
+            self.bound = config.game.max_disturbance * scale if config.game.max_disturbance > 0 else None
             cov = np.broadcast_to(np.diag((config.game.init_std * scale) ** 2), (self.M, self.T, self.dV, self.dV))
             self.adversary = LinearGaussianPolicy(np.zeros((self.M, self.T, self.dV, self.dX)),
                                                   np.zeros((self.M, self.T, self.dV)), cov)
@@ -588,7 +600,7 @@ class GPS:
         start = tic = time.perf_counter()
         sampled_from = self.local.controllers
         samples = sampling.sample(self.envs, sampled_from, cfg.num_samples, self.rng, cfg.noise,
-                                  adversary=self.adversary)
+                                  adversary=None if self.adversary is None else bounded(self.adversary, self.bound))
         W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
 
@@ -772,6 +784,9 @@ class AdversaryConfig:
     """Standard deviation of the initial zero-mean adversary, in units of `disturbance_scale`."""
     disturbance_scale: tuple[float, ...] = ()
     """Per-dimension scale of v (N m); () uses the peg's joint torque scales PR2_GAINS (else ones)."""
+    max_disturbance: float = 10.0
+    """Bound on |v_i| in units of `disturbance_scale` (0: unbounded). A physical limit on the
+    worst case: unbounded torques at small gamma make the 0.01 s RK4 arm simulation diverge."""
     penalty: Literal["quadratic", "cosh"] = "quadratic"
     """g(v): 0.5 sum(wv v^2), or alpha^2 (cosh(wv v) - 1) summed over entries."""
     penalty_weights: tuple[float, ...] = ()
@@ -790,6 +805,17 @@ class AdversaryConfig:
         require(self.num_samples >= 2, "num_samples", f"must be >= 2, got {self.num_samples}")
         require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
         require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
+
+
+def bounded(controller: LinearGaussianPolicy, bound: np.ndarray | None) -> Any:
+    """The controller with its actions clipped to [-bound, bound] (as a sampler callable)."""
+    if bound is None:
+        return controller
+
+    def act(t: int, x: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+        return np.clip(controller.act(t, x, noise), -bound, bound)
+
+    return act
 
 
 def penalty_weights(task: TaskConfig, config: Any, dV: int) -> np.ndarray:
@@ -831,6 +857,7 @@ class Adversary:
         self.T, self.dX, self.dU, self.dV = int(env0.T), int(env0.dX), int(env0.dU), int(env0.dV)
         self.rng = np.random.default_rng([int(seed), 2])
         scale = disturbance_scale(task, config.disturbance_scale, self.dV)
+        self.bound = config.max_disturbance * scale if config.max_disturbance > 0 else None
         M = len(self.envs)
         cov = np.broadcast_to(np.diag((config.init_std * scale) ** 2), (M, self.T, self.dV, self.dV))
         initial = LinearGaussianPolicy(np.zeros((M, self.T, self.dV, self.dX)), np.zeros((M, self.T, self.dV)), cov)
@@ -869,11 +896,12 @@ class Adversary:
         return expand_cost(closed, final, X_all, V)
 
     def _rollouts(self, noiseless: bool) -> sampling.Samples:
+        adversary = bounded(self.local.controllers, self.bound)
         if noiseless:
-            return sampling.sample_noiseless(self.envs, self.policy_act, adversary=self.local.controllers)
+            return sampling.sample_noiseless(self.envs, self.policy_act, adversary=adversary)
         quiet = NoiseConfig(scale=0.0)
         return sampling.sample(self.envs, self.policy_act, self.config.num_samples, self.rng, quiet,
-                               adversary=self.local.controllers, adversary_noise=self.config.noise)
+                               adversary=adversary, adversary_noise=self.config.noise)
 
     def evaluate(self) -> dict[str, Any]:
         """The policy against the noiseless (mean) adversary: objective, cost, success, effort."""

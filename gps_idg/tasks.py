@@ -20,6 +20,7 @@ __all__ = [
     "TaskConfig",
     "PegCostConfig",
     "NavigationCostConfig",
+    "AppliedControlCost",
     "make_envs",
     "build_cost",
     "Observation",
@@ -76,6 +77,12 @@ class NavigationCostConfig:
     along the wheel torques that produce no force)."""
     final_multiplier: float = 0.0
     """Weight of the pose cost at the final state x_T (0: running cost only, as the paper)."""
+    applied_control: bool = False
+    """Charge the control cost on the applied torque clip(u, action bounds) (MuJoCo clamps the
+    wheel torques to +-2 N m) instead of on the commanded u. A network policy's output is not
+    bounded, and far from its training states it commands torques whose cosh overflows; with
+    this the cost stays that of what the wheels deliver (its u-derivatives are zero where u is
+    clamped). The iLQG / iDG solutions stay inside the bounds, where both costs agree."""
 
     def __post_init__(self) -> None:
         require(self.state_alpha > 0, "state_alpha", f"must be > 0, got {self.state_alpha}")
@@ -134,12 +141,43 @@ def _peg_cost(cfg: PegCostConfig, env: Any) -> costs.TrajectoryCost:
     return costs.TrajectoryCost(running=running, final=final)
 
 
+@dataclass(frozen=True, eq=False)
+class AppliedControlCost(costs.CostTerm):
+    """A control term charged on the applied action clip(u, low, high).
+
+    l(x, clip(u)) with its derivatives: the u-derivatives (gradient, Hessian rows and columns,
+    mixed block) of every entry outside [low, high] are zero, which is the exact derivative of
+    the clipped cost away from the bounds. Terms on v are left as they are.
+    """
+
+    term: costs.CostTerm
+    """The control term (acting on u)."""
+    low: np.ndarray
+    """Lower action bounds [dU]."""
+    high: np.ndarray
+    """Upper action bounds [dU]."""
+
+    def __call__(self, x, u, v=None):
+        u = np.asarray(u, dtype=float)
+        out = self.term(x, np.clip(u, self.low, self.high), v)
+        inside = ((u >= self.low) & (u <= self.high)).astype(float)  # [..., T, dU]
+        ones = np.ones(inside.shape[:-1] + (out.lu.shape[-1] - inside.shape[-1],))  # the v entries
+        w = np.concatenate([inside, ones], axis=-1)  # [..., T, dW]
+        return costs.CostDerivatives(out.l, out.lx, out.lu * w, out.lxx,
+                                     out.luu * w[..., :, None] * w[..., None, :], out.lux * w[..., :, None],
+                                     out.dV)
+
+
 def _navigation_cost(cfg: NavigationCostConfig, env: Any) -> costs.TrajectoryCost:
     goal = np.asarray(env.goal, dtype=float)
     pose = costs.SmoothAbsStateCost(target=goal, wx=np.asarray(cfg.state_weights), alpha=cfg.state_alpha,
                                     index=(0, 1, 2))
     control = costs.CoshControlCost(alpha=cfg.control_alpha, wu=np.asarray(cfg.control_weights),
                                     elementwise=cfg.control_elementwise)
+    if cfg.applied_control:
+        spec = env.action_spec()
+        control = AppliedControlCost(control, np.asarray(spec.minimum, dtype=float),
+                                     np.asarray(spec.maximum, dtype=float))
     running = [("pose", pose, 1.0), ("control", control, 1.0)]
     final = [("pose", pose, cfg.final_multiplier)] if cfg.final_multiplier > 0 else []
     if cfg.velocity_weight > 0:

@@ -530,8 +530,7 @@ def plot_trajectories(goal: int, goal_xy: np.ndarray, solved: dict, paths: dict,
     for g in gammas:
         xs = solved[_label(goal, g)]["arrays"]["xs"]
         saddle = solved[_label(goal, g)]["record"]["saddle_point"]
-        ax.plot(xs[:, 0], xs[:, 1], "-" if saddle else ":", color=colour[g],
-                label=f"iDG gamma={g:g}" + ("" if saddle else " (no saddle)"))
+        ax.plot(xs[:, 0], xs[:, 1], "-" if saddle else ":", color=colour[g], label=f"iDG gamma={g:g}")
     ax.plot(0.0, 0.0, "o", color="tab:blue", markersize=7, label="start")
     ax.plot(goal_xy[0], goal_xy[1], "*", color="tab:red", markersize=12, label="goal")
     ax.add_patch(plt.Circle((goal_xy[0], goal_xy[1]), 0.1, fill=False, color="tab:red", linestyle="--"))
@@ -542,8 +541,9 @@ def plot_trajectories(goal: int, goal_xy: np.ndarray, solved: dict, paths: dict,
     ax.set_ylabel("y (m, left)")
     ax.grid(alpha=0.3)
     ax.set_title(f"goal {goal}: solver trajectories (iDG with its adversary)", fontsize=10)
-    ax.legend(loc="lower left" if goal_xy[1] > 0 else "upper left", fontsize=6)
-    if gammas:
+    if not gammas:
+        ax.legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=7)
+    else:
         ax = axes[1]
         for g in gammas:
             for label, style in ((_label(goal, None), "--"), (_label(goal, g), "-")):
@@ -552,8 +552,12 @@ def plot_trajectories(goal: int, goal_xy: np.ndarray, solved: dict, paths: dict,
                     d = np.linalg.norm(p - goal_xy, axis=-1)
                     ax.plot(dt * np.arange(d.shape[0]), d, style, color=colour[g],
                             label=f"gamma={g:g}" if style == "-" else None)
-        ax.plot([], [], "--", color="gray", label="iLQG controller")
+        ax.plot([], [], "-", color="black", linewidth=2.5, label="iLQG (left)")
+        ax.plot([], [], "--", color="gray", label="iLQG controller (right)")
         ax.plot([], [], "-", color="gray", label="iDG controller")
+        ax.plot([], [], ":", color="gray", label="iDG, no saddle point")
+        ax.plot([], [], "o", color="tab:blue", label="start")
+        ax.plot([], [], "*", color="tab:red", markersize=10, label="goal")
         ax.axhline(0.1, color="tab:red", linestyle=":", label="0.1 m")
         ax.set_yscale("log")
         ax.set_xlabel("time (s)")
@@ -583,7 +587,7 @@ def _write_video(path_stem: Path, frames: np.ndarray, fps: int) -> Path:
     import imageio.v3 as iio
 
     ext = ".mp4" if importlib.util.find_spec("imageio_ffmpeg") is not None else ".gif"
-    path = path_stem.with_suffix(ext)
+    path = path_stem.parent / (path_stem.name + ext)  # not with_suffix: labels hold dots (gamma0.65)
     if ext == ".gif":
         data = iio.imwrite("<bytes>", frames, extension=".gif", duration=1000.0 / fps, loop=0)
     else:

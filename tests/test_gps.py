@@ -124,3 +124,29 @@ def test_failed_c_step_keeps_the_reference_controller():
     np.testing.assert_array_equal(local.controllers.K[1], ref.K[1])
     assert res.converged[0] and not res.converged[1]
     assert not np.allclose(local.controllers.k[0], 0.0)
+
+
+def test_substituting_the_adversary_is_exact_on_the_closed_loop():
+    from gps_idg.algorithms.gps import substitute_adversary
+    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+
+    rng = np.random.default_rng(3)
+    M, T, dX, dU, dV = 2, 3, 3, 2, 2
+    dZ = dX + dU + dV
+    Fm = rng.standard_normal((M, T, dX, dZ))
+    fv = rng.standard_normal((M, T, dX))
+    L = rng.standard_normal((M, T, dZ, dZ))
+    Cm = L + np.swapaxes(L, -1, -2)
+    cv, cc = rng.standard_normal((M, T, dZ)), rng.standard_normal((M, T))
+    adv = LinearGaussianPolicy(rng.standard_normal((M, T, dV, dX)), rng.standard_normal((M, T, dV)),
+                               np.broadcast_to(np.eye(dV), (M, T, dV, dV)))
+    dyn = LinearGaussianDynamics(Fm=Fm, fv=fv, dyn_covar=np.broadcast_to(np.eye(dX), (M, T, dX, dX)).copy(),
+                                 x0mu=np.zeros((M, dX)), x0sigma=np.broadcast_to(np.eye(dX), (M, dX, dX)).copy())
+    d2, Cm2, cv2, cc2 = substitute_adversary(dyn, Cm, cv, cc, adv, dU)
+    xu = rng.standard_normal((M, T, dX + dU))
+    v = np.einsum("mtij,mtj->mti", adv.K, xu[..., :dX]) + adv.k
+    z = np.concatenate([xu, v], axis=-1)
+    np.testing.assert_allclose(np.einsum("mtij,mtj->mti", d2.Fm, xu) + d2.fv,
+                               np.einsum("mtij,mtj->mti", Fm, z) + fv, rtol=1e-12)
+    q = lambda A, b, c, y: 0.5 * np.einsum("mti,mtij,mtj->mt", y, A, y) + np.einsum("mti,mti->mt", y, b) + c
+    np.testing.assert_allclose(q(Cm2, cv2, cc2, xu), q(Cm, cv, cc, z), rtol=1e-12)

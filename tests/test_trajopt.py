@@ -32,7 +32,8 @@ from gps_idg.trajopt import (
 ROOT = Path(__file__).resolve().parents[1]
 GAMMAS = (3.0, 0.65)
 # CI size: 3 s horizons (the base still reaches the goals), few iterations, tiny videos.
-SMALL = dict(T=30, gammas=GAMMAS, max_iter=8, random_seeds=2, video_stride=10, video_size=(48, 64))
+SMALL = dict(T=30, gammas=GAMMAS, max_iter=8, random_seeds=2, video_stride=10, video_size=(48, 64),
+             video_gamma=0.5)
 
 
 def _stage(tmp: Path, workers: int = 1, **kw) -> tuple[dict, dict]:
@@ -78,9 +79,18 @@ def test_idg_stage_outputs(idg_run):
     for g in goals:
         assert (out / f"trajectories_goal{g}.png").stat().st_size > 1000
         assert (out / f"video_goal{g}_ilqg.gif").is_file() or (out / f"video_goal{g}_ilqg.mp4").is_file()
-    assert {v["run"] for v in results["videos"]} == {"goal0_ilqg", "goal0_idg_gamma3", "goal1_ilqg",
-                                                      "goal1_idg_gamma3"}
-    assert all(v["frames"] == 4 for v in results["videos"])  # steps 0, 10, 20, 30
+    # video_gamma 0.5 picks the nearest sweep gamma, 0.65.
+    assert {v["run"] for v in results["videos"]} == {"goal0_ilqg", "goal0_idg_gamma0.65", "goal1_ilqg",
+                                                      "goal1_idg_gamma0.65"}
+    for v in results["videos"]:
+        assert v["frames"] == 4  # steps 0, 10, 20, 30
+        assert v["file"] in (f"video_{v['run']}.gif", f"video_{v['run']}.mp4") and (out / v["file"]).is_file()
+    if not results["videos"][0]["file"].endswith(".mp4"):
+        import imageio.v3 as iio
+
+        frames = iio.imread(out / "video_goal1_idg_gamma0.65.gif", index=None)
+        assert frames.shape[0] == 4 and frames.shape[1:3] == (48, 64)
+        assert frames[0].std() > 0 and np.any(frames[0] != frames[-1])  # the base moves
     rows = list(csv.DictReader((out / "trajopt.csv").open()))
     assert tuple(rows[0]) == CSV_COLUMNS
     # goals x controllers (iLQG + one per gamma) x disturbances (none + adversary and random per gamma)

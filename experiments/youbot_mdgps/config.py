@@ -20,7 +20,7 @@ from gps_idg.policies.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig
 
 TASK = TaskConfig(env="youbot", train_conditions=(0, 1, 2, 3), heldout_conditions=(4, 5),
-                  cost=NavigationCostConfig(), goal_in_observation=True)
+                  cost=NavigationCostConfig(applied_control=True), goal_in_observation=True)
 """Four corner goals for training, the far-centre and left-centre goals held out."""
 
 GPS = GPSConfig(algorithm="mdgps", iterations=15, num_samples=5, kl_step=0.1, init_mode="gaussian",

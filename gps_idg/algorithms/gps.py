@@ -210,6 +210,31 @@ def fold_final_cost(q: Quadratic, dyn: LinearGaussianDynamics) -> tuple[np.ndarr
     return Cm, cv, cc
 
 
+def substitute_adversary(dyn: LinearGaussianDynamics, Cm: np.ndarray, cv: np.ndarray, cc: np.ndarray,
+                         adversary: LinearGaussianPolicy, dU: int):
+    """Dynamics and cost over [x, u] with v = Kv x + kv substituted into those over [x, u, v].
+
+    With z = [x; u; v] = Tm [x; u] + c0, Tm = [[I, 0], [0, I], [Kv, 0]], c0 = [0; 0; kv]:
+    Fm' = Fm Tm, fv' = fv + Fm c0, Cm' = Tm' Cm Tm, cv' = Tm' (cv + Cm c0),
+    cc' = cc + cv'c0 + 0.5 c0' Cm c0. (The adversary's exploration noise is left out.)
+    """
+    Kv, kv = adversary.K, adversary.k
+    dV, dX = Kv.shape[-2:]
+    dXU = dX + dU
+    Tm = np.zeros(Kv.shape[:-2] + (dXU + dV, dXU))
+    Tm[..., :dXU, :dXU] = np.eye(dXU)
+    Tm[..., dXU:, :dX] = Kv
+    c0 = np.concatenate([np.zeros(kv.shape[:-1] + (dXU,)), kv], axis=-1)
+    Tt = np.swapaxes(Tm, -1, -2)
+    Cc0 = np.einsum("...ij,...j->...i", Cm, c0)
+    dyn_xu = LinearGaussianDynamics(Fm=dyn.Fm @ Tm, fv=dyn.fv + np.einsum("...ij,...j->...i", dyn.Fm, c0),
+                                    dyn_covar=dyn.dyn_covar, x0mu=dyn.x0mu, x0sigma=dyn.x0sigma)
+    Cm_xu = Tt @ Cm @ Tm
+    cv_xu = np.einsum("...ij,...j->...i", Tt, cv + Cc0)
+    cc_xu = cc + np.sum(cv * c0, axis=-1) + 0.5 * np.sum(c0 * Cc0, axis=-1)
+    return dyn_xu, Cm_xu, cv_xu, cc_xu
+
+
 def _stack_dynamics(dyns: Sequence[LinearGaussianDynamics]) -> LinearGaussianDynamics:
     return LinearGaussianDynamics(
         Fm=np.stack([d.Fm for d in dyns]), fv=np.stack([d.fv for d in dyns]),
@@ -284,22 +309,25 @@ class LocalControllers:
                                       x0mu=d.x0mu[m], x0sigma=d.x0sigma[m])
 
     def adjust_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray,
-                    cc: np.ndarray) -> dict[str, np.ndarray]:
+                    cc: np.ndarray, dynamics: LinearGaussianDynamics | None = None) -> dict[str, np.ndarray]:
         """The step-size rule, then remember this iteration for the next one.
 
         `reference` is the controller whose improvement is measured: for traj_opt the
         controllers that produced this iteration's samples, for MDGPS the linearised policy.
+        `dynamics` (default: the fitted ones) and the cost must be over [x, u]; the game passes
+        them with its adversary substituted (`substitute_adversary`).
         """
+        dynamics = self.dynamics if dynamics is None else dynamics
         out: dict[str, np.ndarray] = {}
         if self.previous is not None:
             p = self.previous
             prev_laplace = cstep_lib.laplace_cost(p.reference, p.dynamics, p.Cm, p.cv, p.cc)
             prev_predicted = cstep_lib.laplace_cost(reference, p.dynamics, p.Cm, p.cv, p.cc)
-            cur_laplace = cstep_lib.laplace_cost(reference, self.dynamics, Cm, cv, cc)
+            cur_laplace = cstep_lib.laplace_cost(reference, dynamics, Cm, cv, cc)
             predicted, actual = cstep_lib.step_improvements(prev_laplace, prev_predicted, cur_laplace)
             self.step_mult = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
             out = {"predicted": predicted, "actual": actual}
-        self.previous = _Previous(reference, self.dynamics, Cm, cv, cc)
+        self.previous = _Previous(reference, dynamics, Cm, cv, cc)
         return out
 
     def c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray) -> cstep_lib.CStepResult:
@@ -625,8 +653,11 @@ class GPS:
 
         tic = time.perf_counter()
         step_mult = self.local.step_mult.copy()
-        if self.game:  # the step-size rule is not defined for the game: step_mult stays fixed
-            improvement = {}
+        if self.game:  # the step-size rule on the closed loop with this iteration's adversary
+            dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
+                                                               self.adversary, self.dU)
+            improvement = self.local.adjust_step(reference, Cm_xu, cv_xu, cc_xu, dynamics=dyn_xu)
+            step_mult = self.local.step_mult.copy()
             res = self.local.game_step(reference, Cm, cv, self.game_cstep)
             self.adversary = res.adversary
         else:

@@ -15,7 +15,11 @@ controller (iLQG and each iDG) then runs on the real environment against
   adversary's nominal schedule v_bar (one schedule per seed, the same for every controller).
 
 So the iLQG controller and the iDG controllers are compared under the same attacks. With
-``solver='ilqg'`` the stage runs iLQG alone and evaluates it without disturbance.
+``solver='ilqg'`` the stage runs iLQG alone and evaluates it without disturbance. K and Kv are
+recomputed at the final trajectory with the least regulariser that works (``final_gains``;
+``feedback_gains='solver'`` keeps the solver's last, possibly heavily regularised, gains). A
+rollout whose disturbance or state blows up (|v| > 1e8 N m, |x| > 1e6) stops there and is
+counted as diverged (MuJoCo would reset such a state silently).
 
 Costs (the seed paper's, scaled for our model; the defaults are those of
 ``gps_idg.algorithms.costs.youbot_cost``):
@@ -55,7 +59,9 @@ import numpy as np
 
 from gps_idg import checkpoint
 from gps_idg.algorithms import costs
-from gps_idg.algorithms.ilqg import Model, TrajOptConfig, idg, ilqg, initial_disturbance
+from gps_idg.algorithms.idg import game_backward
+from gps_idg.algorithms.ilqg import Model, TrajOptConfig, idg, ilqg, initial_disturbance, lq_expansion
+from gps_idg.algorithms.lqr import lqr_backward
 from gps_idg.config import require
 
 __all__ = [
@@ -65,6 +71,8 @@ __all__ = [
     "stage_cost",
     "solver_config",
     "closed_loop",
+    "Rollout",
+    "final_gains",
     "matched_random_disturbance",
     "run_trajopt",
     "CSV_COLUMNS",
@@ -106,6 +114,12 @@ class TrajOptStageConfig:
     cosh_elementwise: bool = True
     """Per-wheel cosh terms sum_i cosh(w_i a_i) - 1 (diagonal Hessian) instead of the paper's
     cosh(w'a) - 1 (rank-one Hessian)."""
+    feedback_gains: Literal["final", "solver"] = "final"
+    """Gains of the evaluated controllers: 'final' recomputes the backward pass at the final
+    trajectory with the smallest regulariser (0, then 1e-6, 1e-5, ...) that is positive
+    definite (iLQG) or a saddle (iDG); 'solver' keeps the solver's last backward pass, whose
+    regulariser is wherever the schedule stood when the run stopped (up to ~30 after failed line
+    searches, which damps the feedback)."""
     schedule: Literal["tassa", "paper"] = "tassa"
     """Regularisation schedule of both solvers (gps_idg.algorithms.ilqg)."""
     max_iter: int = 50
@@ -146,6 +160,8 @@ class TrajOptStageConfig:
         require(self.solver in ("ilqg", "idg"), "solver", f"must be 'ilqg' or 'idg', got {self.solver!r}")
         require(self.schedule in ("tassa", "paper"), "schedule",
                 f"must be 'tassa' or 'paper', got {self.schedule!r}")
+        require(self.feedback_gains in ("final", "solver"), "feedback_gains",
+                f"must be 'final' or 'solver', got {self.feedback_gains!r}")
         require(self.idg_warm_start in ("ilqg", "zero"), "idg_warm_start",
                 f"must be 'ilqg' or 'zero', got {self.idg_warm_start!r}")
         require(len(self.goals) > 0, "goals", "needs at least one goal")
@@ -213,6 +229,25 @@ def solver_config(cfg: TrajOptStageConfig, keep_history: bool = True) -> TrajOpt
                          schedule=cfg.schedule, mu_init=cfg.mu_init, keep_history=keep_history)
 
 
+_DIVERGED_ACTION = 1e8  # (N m) a commanded disturbance beyond this ends a rollout as diverged
+_DIVERGED_STATE = 1e6  # (m, rad, m/s, rad/s) a state entry beyond this ends a rollout as diverged
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A closed-loop rollout (``closed_loop``)."""
+
+    xs: np.ndarray
+    """States [T+1, dX]; after a divergence the last finite state is held."""
+    us: np.ndarray
+    """Applied (clipped) torques [T, dU]; zero after a divergence."""
+    vs: np.ndarray | None
+    """Disturbances [T, dV] (zero after a divergence), or None without one."""
+    diverged_at: int | None
+    """First step whose disturbance or next state was non-finite or beyond the divergence bounds
+    (|v| > 1e8 N m, |x| > 1e6), or None. MuJoCo would otherwise reset such a state silently."""
+
+
 def closed_loop(
     step: Any,
     x0: np.ndarray,
@@ -223,7 +258,7 @@ def closed_loop(
     u_limit: float | None = None,
     adversary: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     v_open: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+) -> Rollout:
     """Roll a feedback controller out on the model ``step(x, u, v)``.
 
     u_t = clip(u_bar_t + K_t (x_t - x_bar_t), -u_limit, u_limit); the disturbance is either
@@ -232,34 +267,44 @@ def closed_loop(
 
     Args:
       x0 [dX]; x_bar [T+1, dX], u_bar [T, dU], K [T, dU, dX]: the controller.
-    Returns:
-      (xs [T+1, dX], us [T, dU] the applied torques, vs [T, dV] or None).
     """
     if adversary is not None and v_open is not None:
         raise ValueError("give either an adversary or an open-loop disturbance, not both")
     T, dU = u_bar.shape
     xs = np.empty((T + 1, np.asarray(x0).shape[-1]))
     xs[0] = x0
-    us = np.empty((T, dU))
+    us = np.zeros((T, dU))
     vs = None
     if adversary is not None:
         xv_bar, v_bar, Kv = adversary
-        vs = np.empty((T, v_bar.shape[-1]))
+        vs = np.zeros((T, v_bar.shape[-1]))
     elif v_open is not None:
-        vs = np.asarray(v_open, dtype=float)
+        vs = np.array(v_open, dtype=float)
+    diverged = None
     for t in range(T):
         u = u_bar[t] + K[t] @ (xs[t] - x_bar[t])
         if u_limit is not None:
             u = np.clip(u, -u_limit, u_limit)
-        us[t] = u
         v = None
         if adversary is not None:
-            vs[t] = v_bar[t] + Kv[t] @ (xs[t] - xv_bar[t])
-            v = vs[t]
+            v = v_bar[t] + Kv[t] @ (xs[t] - xv_bar[t])
         elif vs is not None:
             v = vs[t]
-        xs[t + 1] = step(xs[t], u, v)
-    return xs, us, vs
+        ok = bool(np.all(np.isfinite(u)) and np.all(np.abs(u) < _DIVERGED_ACTION))
+        if ok and v is not None:
+            ok = bool(np.all(np.isfinite(v)) and np.all(np.abs(v) < _DIVERGED_ACTION))
+        x_next = step(xs[t], u, v) if ok else None
+        if x_next is None or not (np.all(np.isfinite(x_next)) and np.all(np.abs(x_next) < _DIVERGED_STATE)):
+            diverged = t
+            xs[t + 1:] = xs[t]
+            if vs is not None:
+                vs[t:] = 0.0
+            break
+        us[t] = u
+        if vs is not None:
+            vs[t] = v
+        xs[t + 1] = x_next
+    return Rollout(xs=xs, us=us, vs=vs, diverged_at=diverged)
 
 
 def matched_random_disturbance(rng: np.random.Generator, T: int, dV: int, energy: float,
@@ -278,6 +323,34 @@ def matched_random_disturbance(rng: np.random.Generator, T: int, dV: int, energy
 # --------------------------------------------------------------------------------------------
 # Solver runs (one per goal, and per goal x gamma), serial or in spawned worker processes
 # --------------------------------------------------------------------------------------------
+
+
+_GAIN_MU = (0.0,) + tuple(10.0 ** np.arange(-6, 11))  # regulariser ladder of final_gains
+
+
+def final_gains(model: Model, cost: costs.TrajectoryCost, xs: np.ndarray, us: np.ndarray,
+                vs: np.ndarray | None, game: bool
+                ) -> tuple[np.ndarray, np.ndarray | None, float] | None:
+    """Feedback gains at the final trajectory with the least regularisation that works.
+
+    One backward pass (LQR, or the game's with v the maximiser) of the LQ expansion around
+    (xs [T+1, dX], us [T, dU], vs [T, dV]) for mu = 0, 1e-6, 1e-5, ..., 1e10 until it is positive
+    definite (LQR) or a saddle at every step (game). Returns (K [T, dU, dX], Kv [T, dV, dX] or
+    None, mu), or None when no mu of the ladder works.
+    """
+    Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, game)
+    zero = np.zeros(Fm.shape[:-1])
+    for mu in _GAIN_MU:
+        if game:
+            bw = game_backward(Fm, zero, Cm, cv, us.shape[-1], mu_u=mu, mu_v=mu, Vxx_final=fin.lxx,
+                               Vx_final=fin.lx)
+            if bool(bw.bounded_all):
+                return bw.Ku, bw.Kv, float(mu)
+        else:
+            bw = lqr_backward(Fm, zero, Cm, cv, reg=mu, Vxx_final=fin.lxx, Vx_final=fin.lx)
+            if bool(bw.pd_ok):
+                return bw.K, None, float(mu)
+    return None
 
 
 def _label(goal: int, gamma: float | None) -> str:
@@ -314,6 +387,14 @@ def _solve(payload: dict) -> dict:
             else:
                 vs0 = np.zeros((T, dV))
             res = idg(model, stage_cost(cfg, env.goal, gamma), env.x0, us0, vs0, config=solver_config(cfg))
+    K, Kv, gain_mu = res.K, res.Kv, None
+    if cfg.feedback_gains == "final":
+        with threadpool_limits(1):
+            cost = stage_cost(cfg, env.goal, gamma)
+            gains = final_gains(model, cost, res.xs, res.us, res.vs if gamma is not None else None,
+                                gamma is not None)
+        if gains is not None:
+            K, Kv, gain_mu = gains
     wall = time.perf_counter() - tic
     distances = [float(env.metrics(h[0])["distance"]) for h in res.history]
     reached = [i for i, d in enumerate(distances) if d < 0.1]  # GOAL_RADIUS of the youBot task
@@ -342,8 +423,10 @@ def _solve(payload: dict) -> dict:
         "max_abs_u": float(np.max(np.abs(res.us))),
         "max_abs_v": 0.0 if vs is None else float(np.max(np.abs(vs))),
         "final_regularisation": float(res.mu[-1]) if res.mu.size else float(cfg.mu_init),
+        "gain_regularisation": gain_mu,
+        "max_gain_norm": float(np.max(np.linalg.norm(K, axis=(-2, -1)))),
     }
-    arrays = {"xs": res.xs, "us": res.us, "vs": vs, "K": res.K, "Kv": res.Kv, "mu": res.mu}
+    arrays = {"xs": res.xs, "us": res.us, "vs": vs, "K": K, "Kv": Kv, "mu": res.mu}
     return {"record": record, "arrays": arrays, "wall_time": wall}
 
 
@@ -419,13 +502,11 @@ def _evaluate_goal(cfg: TrajOptStageConfig, seed: int, goal: int, solved: dict) 
                 for v in random_schedules[g]:
                     outcomes.append(closed_loop(env.step_state, env.x0, a["xs"], a["us"], a["K"], u_limit=limit,
                                                 v_open=v))
-            dist = np.array([float(env.metrics(xs)["distance"]) for xs, _, _ in outcomes])
-            cost = np.array([float(task.total(xs, us)) for xs, us, _ in outcomes])
-            energy = np.array([0.0 if vs is None else float(np.sum(vs * vs)) for _, _, vs in outcomes])
-            if kind == "adversary":
-                paths[(rec["label"], g)] = outcomes[0][0][:, :2]
-            if kind == "none":
-                paths[(rec["label"], None)] = outcomes[0][0][:, :2]
+            dist = np.array([float(env.metrics(o.xs)["distance"]) for o in outcomes])
+            cost = np.array([float(task.total(o.xs, o.us)) for o in outcomes])
+            energy = np.array([0.0 if o.vs is None else float(np.sum(o.vs * o.vs)) for o in outcomes])
+            if kind in ("none", "adversary"):
+                paths[(rec["label"], g)] = outcomes[0].xs[:, :2]
             rows.append({
                 "goal": int(goal),
                 "controller": rec["solver"],
@@ -439,6 +520,7 @@ def _evaluate_goal(cfg: TrajOptStageConfig, seed: int, goal: int, solved: dict) 
                 "cost": float(cost.mean()),
                 "cost_max": float(cost.max()),
                 "disturbance_energy": float(energy.mean()),
+                "diverged": sum(o.diverged_at is not None for o in outcomes),
                 "controller_iterations": rec["iterations"],
                 "controller_converged": rec["converged"],
                 "controller_saddle_point": rec["saddle_point"],
@@ -489,7 +571,7 @@ def _comparison(cfg: TrajOptStageConfig, rows: list[dict], runs: list[dict]) -> 
 
 CSV_COLUMNS = ("goal", "controller", "controller_gamma", "disturbance", "attack_gamma", "samples",
                "final_distance", "final_distance_max", "success_rate", "cost", "cost_max",
-               "disturbance_energy", "controller_iterations", "controller_converged",
+               "disturbance_energy", "diverged", "controller_iterations", "controller_converged",
                "controller_saddle_point")
 
 

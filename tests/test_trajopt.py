@@ -63,7 +63,8 @@ def test_experiment_configs_load():
 
 
 @pytest.mark.parametrize("field, value", [
-    ("solver", "lqr"), ("schedule", "fast"), ("idg_warm_start", "x"), ("goals", ()), ("goals", (0, 0)), ("gammas", (1.0, -1.0)), ("gammas", ()),
+    ("solver", "lqr"), ("schedule", "fast"), ("idg_warm_start", "x"), ("feedback_gains", "x"),
+    ("goals", ()), ("goals", (0, 0)), ("gammas", (1.0, -1.0)), ("gammas", ()),
     ("control_weights", (1.0, 1.0)), ("max_iter", 0), ("random_seeds", -1), ("video_size", (8, 8)),
 ])
 def test_config_validation_names_the_field(field, value):
@@ -101,6 +102,8 @@ def test_idg_stage_outputs(idg_run):
         assert r["iterations"] >= 1 and len(r["objective_history"]) == r["iterations"] + 1
         assert isinstance(r["converged"], bool) and r["success"] == (r["final_distance"] < 0.1)
         assert (r["saddle_point"] is None) == (r["solver"] == "ilqg")
+        if r["solver"] == "ilqg" or r["saddle_point"]:  # evaluated with unregularised final gains
+            assert r["gain_regularisation"] == 0.0 and r["max_gain_norm"] > 0
     assert len(results["comparison"]) == len(goals) * G
     # The stage reaches both goals with iLQG and with the game at gamma = 3 even at this size.
     assert all(r["success"] for r in runs if r["gamma"] in (None, 3.0))
@@ -160,29 +163,34 @@ def test_closed_loop_reproduces_the_solver_trajectories():
     plain = _solve({"cfg": cfg, "goal": 1, "gamma": None, "gamma_index": None, "us0": None, "seed": 0})
     game = _solve({"cfg": cfg, "goal": 1, "gamma": 3.0, "gamma_index": 0, "us0": None, "seed": 0})
     p, g = plain["arrays"], game["arrays"]
-    xs, us, vs = closed_loop(env.step_state, env.x0, p["xs"], p["us"], p["K"], u_limit=2.0)
-    np.testing.assert_array_equal(xs, p["xs"])
-    assert vs is None
-    np.testing.assert_array_equal(us, np.clip(p["us"], -2.0, 2.0))
-    xs, us, vs = closed_loop(env.step_state, env.x0, g["xs"], g["us"], g["K"], u_limit=2.0,
-                             adversary=(g["xs"], g["vs"], g["Kv"]))
-    np.testing.assert_array_equal(xs, g["xs"])
-    np.testing.assert_array_equal(vs, g["vs"])
+    r = closed_loop(env.step_state, env.x0, p["xs"], p["us"], p["K"], u_limit=2.0)
+    np.testing.assert_array_equal(r.xs, p["xs"])
+    assert r.vs is None and r.diverged_at is None
+    np.testing.assert_array_equal(r.us, np.clip(p["us"], -2.0, 2.0))
+    a = closed_loop(env.step_state, env.x0, g["xs"], g["us"], g["K"], u_limit=2.0,
+                    adversary=(g["xs"], g["vs"], g["Kv"]))
+    np.testing.assert_array_equal(a.xs, g["xs"])
+    np.testing.assert_array_equal(a.vs, g["vs"])
     # An explicit zero schedule is the nominal system.
-    xs0, _, _ = closed_loop(env.step_state, env.x0, p["xs"], p["us"], p["K"], u_limit=2.0,
-                            v_open=np.zeros((env.T, env.dV)))
-    np.testing.assert_array_equal(xs0, p["xs"])
+    z = closed_loop(env.step_state, env.x0, p["xs"], p["us"], p["K"], u_limit=2.0,
+                    v_open=np.zeros((env.T, env.dV)))
+    np.testing.assert_array_equal(z.xs, p["xs"])
     # The feedback acts: from a perturbed start, K pulls the state back towards the nominal.
     x0 = env.x0.copy()
     x0[:2] += 0.05
-    xs_fb, _, _ = closed_loop(env.step_state, x0, p["xs"], p["us"], p["K"], u_limit=2.0)
-    xs_ol, _, _ = closed_loop(env.step_state, x0, p["xs"], p["us"], np.zeros_like(p["K"]), u_limit=2.0)
-    err = lambda z: np.linalg.norm(z[-1, :2] - p["xs"][-1, :2])  # noqa: E731
-    assert err(xs_fb) < 0.5 * err(xs_ol)
+    fb = closed_loop(env.step_state, x0, p["xs"], p["us"], p["K"], u_limit=2.0)
+    ol = closed_loop(env.step_state, x0, p["xs"], p["us"], np.zeros_like(p["K"]), u_limit=2.0)
+    err = lambda z: np.linalg.norm(z.xs[-1, :2] - p["xs"][-1, :2])  # noqa: E731
+    assert err(fb) < 0.5 * err(ol)
+    # A huge disturbance ends the rollout as diverged (MuJoCo would reset the state silently).
+    v = np.zeros((env.T, env.dV))
+    v[5] = 1e9
+    d = closed_loop(env.step_state, env.x0, p["xs"], p["us"], p["K"], u_limit=2.0, v_open=v)
+    assert d.diverged_at == 5 and np.all(d.xs[6:] == d.xs[5]) and not np.any(d.vs[5:])
     # The solver's task cost is the evaluation's cost when no torque is clipped.
     cost = stage_cost(cfg, env.goal)
     if np.abs(p["us"]).max() <= 2.0:
-        assert float(cost.total(xs, us)) == pytest.approx(plain["record"]["task_cost"], rel=1e-12)
+        assert float(cost.total(r.xs, r.us)) == pytest.approx(plain["record"]["task_cost"], rel=1e-12)
 
 
 def test_matched_energy_random_disturbance(idg_run):
@@ -234,4 +242,6 @@ def test_config_is_a_frozen_dataclass_with_field_docs():
         cfg.solver = "ilqg"  # type: ignore[misc]
     source = Path(__file__).resolve().parents[1].joinpath("gps_idg/trajopt.py").read_text()
     for f in dataclasses.fields(TrajOptStageConfig):
-        assert f'    {f.name}:' in source and source.split(f'    {f.name}:', 1)[1].split("\n", 2)[1].strip().startswith('"""')
+        assert f"    {f.name}:" in source, f.name
+        line_after = source.split(f"    {f.name}:", 1)[1].split("\n", 2)[1]
+        assert line_after.strip().startswith('"""'), f.name

@@ -828,8 +828,9 @@ class AdversaryConfig:
     """Dual search of the adversary's C-step."""
     noise: NoiseConfig = NoiseConfig()
     """Exploration noise of the adversary."""
-    dynamics: DynamicsConfig = DynamicsConfig()
-    """Learned closed-loop dynamics x' ~ f(x, v) and their prior."""
+    dynamics: DynamicsConfig = DynamicsConfig(prior=GMMPriorConfig(max_clusters=20))
+    """Learned closed-loop dynamics x' ~ f(x, v) and their prior (20 components: the sweep trains
+    11 gammas x 11 iterations; the protagonist's prior keeps the seed paper's 40)."""
 
     def __post_init__(self) -> None:
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")

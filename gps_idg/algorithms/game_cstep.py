@@ -44,6 +44,7 @@ import numpy as np
 
 from gps_idg.algorithms import lqr
 from gps_idg.algorithms.cstep import (
+    CStepConfig,
     NonPositiveDefiniteError,
     _controller_arrays,
     _kl_terms,
@@ -69,21 +70,10 @@ _PROBE = 1e-4  # relative step of eta of the slope probe of KL(eta)
 
 
 @dataclass(frozen=True)
-class GameCStepConfig:
-    """Settings of the game C-step: the dual search on eta (as ``cstep.CStepConfig``) and the players."""
+class GameCStepConfig(CStepConfig):
+    """Settings of the game C-step: the dual search on eta (``cstep.CStepConfig``; its
+    max_iterations count adversary-unbounded tries too) and the players."""
 
-    min_eta: float = 1e-8
-    """Smallest eta tried; a KL below epsilon there is accepted (the constraint is inactive)."""
-    max_eta: float = 1e16
-    """Largest eta; raising eta past it to make Q~_uu positive definite is an error."""
-    del0: float = 1e-4
-    """First increment of eta when Q~_uu is not positive definite (doubles on each failure)."""
-    tolerance: float = 0.1
-    """Converged when |KL - epsilon| < tolerance * epsilon."""
-    max_iterations: int = 50
-    """Most dual-search iterations per condition (adversary-unbounded tries included)."""
-    max_ent_weight: float = 0.0
-    """omega: weight of an extra entropy bonus of the u player (GPS's ``max_ent_traj``)."""
     u_covariance: str = "stage"
     """The u player's covariance: "stage" = inv(Q~_uu) (exact for an adversary v(x)), or
     "schur" = inv(Q~_uu - Q~_uv Q~_vv^-1 Q~_vu) (smaller: as if v reacted to the sampled u)."""

@@ -51,27 +51,38 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class GameConfig:
+class DisturbanceConfig:
+    """The disturbance v and its penalty g, shared by the brittleness adversary and the game."""
+
+    init_std: float = 1.0
+    """Standard deviation of the first (zero-mean) adversary, in units of the disturbance scale."""
+    max_disturbance: float = 10.0
+    """Bound on |v_i| in units of the disturbance scale (0: unbounded). A physical limit on the
+    worst case: unbounded torques at small gamma make the 0.01 s RK4 arm simulation diverge."""
+    penalty: Literal["quadratic", "cosh"] = "quadratic"
+    """g(v): 0.5 sum(wv v^2), or alpha^2 sum(cosh(wv v) - 1)."""
+    penalty_weights: tuple[float, ...] = ()
+    """wv of g; () uses the task's torque-cost weights (peg: torque_scale / PR2_GAINS)."""
+
+    def __post_init__(self) -> None:
+        require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
+        require(self.max_disturbance >= 0, "max_disturbance", f"must be >= 0, got {self.max_disturbance}")
+
+
+@dataclass(frozen=True)
+class GameConfig(DisturbanceConfig):
     """The adversary that robust MDGPS (mdgps_idg) plays against in its C-step."""
 
     gamma: float = 1.0
     """Penalty weight of the adversary's effort g(v) in the game's cost c - gamma g."""
-    penalty: Literal["quadratic", "cosh"] = "quadratic"
-    """g(v): 0.5 sum(wv v^2) or alpha^2 sum(cosh(wv v) - 1)."""
-    penalty_weights: tuple[float, ...] = ()
-    """wv; () uses the task's torque-cost weights (like the brittleness test's g)."""
-    init_std: float = 1.0
-    """Standard deviation of the first (zero-mean) adversary, in units of the disturbance scale."""
-    max_disturbance: float = 10.0
-    """Bound on |v_i| in units of the disturbance scale (0: unbounded)."""
     exploration_std: float = 0.3
     """Standard deviation of the adversary's exploration after each game C-step (same units)."""
     cstep: GameCStepConfig = GameCStepConfig()
     """Dual search of the game C-step (its adversary_covar is set from exploration_std)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         require(self.gamma > 0, "gamma", f"must be > 0, got {self.gamma}")
-        require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
         require(self.exploration_std > 0, "exploration_std", f"must be > 0, got {self.exploration_std}")
 
 
@@ -802,7 +813,7 @@ def _jsonable(value: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class AdversaryConfig:
+class AdversaryConfig(DisturbanceConfig):
     """Settings of the adversary stage (the seed paper's Algorithm 1, done as GPS on v)."""
 
     iterations: int = 11
@@ -811,17 +822,8 @@ class AdversaryConfig:
     """Rollouts per condition per iteration."""
     kl_step: float = 1.0
     """KL step per time step of the adversary's C-step."""
-    init_std: float = 1.0
-    """Standard deviation of the initial zero-mean adversary, in units of `disturbance_scale`."""
     disturbance_scale: tuple[float, ...] = ()
     """Per-dimension scale of v (N m); () uses the peg's joint torque scales PR2_GAINS (else ones)."""
-    max_disturbance: float = 10.0
-    """Bound on |v_i| in units of `disturbance_scale` (0: unbounded). A physical limit on the
-    worst case: unbounded torques at small gamma make the 0.01 s RK4 arm simulation diverge."""
-    penalty: Literal["quadratic", "cosh"] = "quadratic"
-    """g(v): 0.5 sum(wv v^2), or alpha^2 (cosh(wv v) - 1) summed over entries."""
-    penalty_weights: tuple[float, ...] = ()
-    """wv of g; () uses the task's torque-cost weights (peg: torque_scale / PR2_GAINS)."""
     step: cstep_lib.StepSizeConfig = cstep_lib.StepSizeConfig()
     """Step-size rule of the adversary's KL bound."""
     cstep: cstep_lib.CStepConfig = cstep_lib.CStepConfig()
@@ -833,10 +835,10 @@ class AdversaryConfig:
     11 gammas x 11 iterations; the protagonist's prior keeps the seed paper's 40)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
         require(self.num_samples >= 2, "num_samples", f"must be >= 2, got {self.num_samples}")
         require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
-        require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
 
 
 def bounded(controller: LinearGaussianPolicy, bound: np.ndarray | None) -> Any:

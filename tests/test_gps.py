@@ -150,3 +150,28 @@ def test_substituting_the_adversary_is_exact_on_the_closed_loop():
                                np.einsum("mtij,mtj->mti", Fm, z) + fv, rtol=1e-12)
     q = lambda A, b, c, y: 0.5 * np.einsum("mti,mtij,mtj->mt", y, A, y) + np.einsum("mti,mti->mt", y, b) + c
     np.testing.assert_allclose(q(Cm2, cv2, cc2, xu), q(Cm, cv, cc, z), rtol=1e-12)
+
+
+def test_robust_gps_runs_the_game_on_the_real_config(tmp_path):
+    """A CI-sized run of experiments/peg_robust_idg's GPS stage: the game C-step is bounded and
+    meets its KL bound, the adversary acts in the samples, and the cost falls."""
+    from pathlib import Path
+
+    from gps_idg import run
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "idg"
+    assert run.main(["--quiet", str(root / "experiments/peg_robust_idg"), "--logdir", str(out),
+                     "--set", "robustness=None", "--set", "task.T=40", "--set", "task.heldout_conditions=()",
+                     "--set", "gps.iterations=3", "--set", "gps.num_samples=5",
+                     "--set", "gps.sstep.iterations=150", "--set", "gps.dynamics.prior.max_clusters=4",
+                     "--set", "gps.policy_prior.gmm.max_clusters=4"]) == 0
+    import json
+
+    its = json.loads((out / "results.json").read_text())["gps"]["iterations"]
+    assert all(all(i["game_bounded"]) for i in its)
+    assert all(i["adversary_mean_abs_v"] > 0 for i in its)
+    assert its[-1]["cost_mean"] < its[0]["cost_mean"]
+    for i in its:
+        kl, eps = np.array(i["kl"]), np.array(i["epsilon"])
+        assert np.all((np.abs(kl - eps) < 0.1 * eps) | (kl < eps))

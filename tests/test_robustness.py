@@ -61,6 +61,10 @@ def test_sweep_outputs(sweep):
     assert per[0]["effort"] > per[-1]["effort"]
     assert per[0]["policy_cost"] >= per[-1]["policy_cost"] - 1e-6 * abs(per[-1]["policy_cost"])
     assert abs(res["largest_gamma_cost_ratio"] - 1.0) < 0.1
+    # the reported adversary is the best one found, never worse than doing nothing
+    nominal = np.array(res["nominal"]["policy_cost"])
+    for row in per:
+        assert np.all(np.array(row["per_condition"]["objective"]) >= nominal - 1e-9 * np.abs(nominal))
 
 
 def test_parallel_equals_serial(sweep):

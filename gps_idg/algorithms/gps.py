@@ -969,11 +969,26 @@ class Adversary:
         return record
 
     def run(self, monitor: Any = None, label: str = "") -> dict[str, Any]:
-        """All iterations, then the evaluation against the final adversary."""
+        """All iterations; returns, per condition, the evaluation of the best adversary found.
+
+        The noiseless adversary is evaluated before the first iteration (the zero-mean initial
+        adversary: the undisturbed policy) and after every C-step; each condition keeps the one
+        with the largest objective sum_t c - gamma g. So the reported optimum is never below
+        doing nothing, and a late C-step that overshoots on the real system does not hide an
+        earlier, better adversary. `best_iteration` says where it came from (0: the initial one).
+        """
+        with threadpool_limits(limits=1, user_api="blas"):
+            best = self.evaluate()
+        best["best_iteration"] = np.zeros(len(self.envs), dtype=int)
         for i in range(self.config.iterations):
             rec = self.iteration()
             if monitor is not None and label:
                 monitor.scalars({f"adversary_{label}/objective": float(rec["sample_objective"].mean()),
                                  f"adversary_{label}/policy_cost": float(rec["sample_policy_cost"].mean())}, i)
-        with threadpool_limits(limits=1, user_api="blas"):
-            return self.evaluate()
+            with threadpool_limits(limits=1, user_api="blas"):
+                cur = self.evaluate()
+            better = cur["objective"] > best["objective"]
+            for key, value in cur.items():
+                best[key] = np.where(better, value, best[key])
+            best["best_iteration"] = np.where(better, i + 1, best["best_iteration"])
+        return best

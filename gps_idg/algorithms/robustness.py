@@ -211,7 +211,8 @@ def _row(result: dict, min_success: int) -> dict:
         "effort": float(np.mean(result["effort"])),
         "sample_objective_last": float(np.mean(result["history"][-1]["sample_objective"])),
         "accepted": accepted(success, min_success),
-        "per_condition": {k: result[k] for k in ("objective", "policy_cost", "effort", "success", "final_distance")},
+        "per_condition": {k: result[k] for k in ("objective", "policy_cost", "effort", "success", "final_distance",
+                                                 "best_iteration")},
     }
 
 

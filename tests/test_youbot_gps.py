@@ -50,8 +50,10 @@ def _check_gps(results: dict, iterations: int) -> None:
         assert np.all(np.isfinite(record["train_cost"]))
         assert not any(record["cstep_failed"])
     first, last = gps["iterations"][0], gps["iterations"][-1]
-    # Learning: the local controllers' samples cost less than the initial noise does.
+    # Learning: the local controllers' samples and the distilled network both cost less than at
+    # the first iteration (measured at this size: about 0.6 and 0.55 of it).
     assert last["cost_mean"] < 0.8 * first["cost_mean"], (first["cost_mean"], last["cost_mean"])
+    assert np.mean(last["train_cost"]) < 0.8 * np.mean(first["train_cost"])
     final = gps["final"]
     assert final["iteration"] == iterations - 1 and 0.0 <= final["train_success_rate"] <= 1.0
     assert final["heldout_success_rate"] is not None

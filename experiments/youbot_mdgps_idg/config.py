@@ -9,7 +9,8 @@ gamma only once the local controllers stabilise the base (against the open-loop 
 controllers even gamma = 10 leaves no bounded game within the KL bound). So the first 10
 iterations play a negligible adversary (gamma = 1e4, numerically the single-player C-step), then
 gamma falls to 2, the smallest value at which the game C-step still meets its KL bound on every
-condition (at 1.5 and below it stops converging, and at 1 the rollouts diverge).
+condition (from 1.7 down the dual search misses the bound, and at 1 the rollouts diverge).
+Needs `GameConfig.gamma_schedule` in gps_idg/algorithms/gps.py.
 """
 
 from gps_idg.algorithms.gps import AdversaryConfig, GameConfig, GPSConfig

@@ -79,10 +79,17 @@ class GameConfig(DisturbanceConfig):
     """Standard deviation of the adversary's exploration after each game C-step (same units)."""
     cstep: GameCStepConfig = GameCStepConfig()
     """Dual search of the game C-step (its adversary_covar is set from exploration_std)."""
+    gamma_schedule: tuple[float, ...] = ()
+    """gamma per iteration: iteration i plays gamma_schedule[min(i, len - 1)]; () plays `gamma`
+    throughout. The game on the fitted dynamics has a saddle at a moderate gamma only once the
+    local controllers stabilise the task, so a run can start against a negligible adversary
+    (a large gamma) and lower it (docs/youbot_gps.md)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         require(self.gamma > 0, "gamma", f"must be > 0, got {self.gamma}")
+        require(all(g > 0 for g in self.gamma_schedule), "gamma_schedule",
+                f"must all be > 0, got {self.gamma_schedule}")
         require(self.exploration_std > 0, "exploration_std", f"must be > 0, got {self.exploration_std}")
 
 
@@ -557,6 +564,13 @@ class GPS:
     def M(self) -> int:
         return len(self.envs)
 
+    def game_gamma(self, itr: int) -> float:
+        """gamma of the game C-step at iteration `itr` (`GameConfig.gamma_schedule`, else gamma)."""
+        game = self.config.game
+        if game.gamma_schedule:
+            return float(game.gamma_schedule[min(itr, len(game.gamma_schedule) - 1)])
+        return float(game.gamma)
+
     # ---------------------------------------------------------------- pieces of an iteration
     def network_controller(self, observation: Observation) -> Callable:
         """The network policy as a batched sampler controller act(t, x [M, N, dX], noise)."""
@@ -646,6 +660,8 @@ class GPS:
         logs = self.local.fit_dynamics(samples.X_all, W)
         times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
 
+        if self.game:
+            self.penalty = dataclasses.replace(self.penalty, gamma=self.game_gamma(itr))
         run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
         quad = expand_cost(run, fin, samples.X_all, W)
         Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
@@ -702,6 +718,7 @@ class GPS:
             **evaluation,
         }
         if self.game:
+            record["game_gamma"] = self.game_gamma(itr)
             record["game_bounded"] = np.asarray(res.bounded)
             record["adversary_mean_abs_v"] = float(np.abs(samples.V).mean())
         if improvement:

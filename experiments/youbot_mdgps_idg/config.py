@@ -31,10 +31,10 @@ GAME = GameConfig(gamma=2.0, gamma_schedule=GAMMA_SCHEDULE, penalty="quadratic",
 GPS = GPSConfig(algorithm="mdgps_idg", iterations=18, num_samples=5, kl_step=0.1, init_mode="gaussian",
                 init=InitLQRConfig(init_var=0.1), game=GAME)
 
-GAMMAS = (0.1, 0.3, 0.5, 0.6, 0.7, 0.8, 1.0, 3.0, 10.0)
+GAMMAS = (0.1, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 10.0, 30.0)
 """The sweep of experiments/youbot_robust."""
 
-ADVERSARY = AdversaryConfig(iterations=11, num_samples=5, kl_step=0.1, init_std=0.3, max_disturbance=2.0,
+ADVERSARY = AdversaryConfig(iterations=11, num_samples=5, kl_step=0.1, init_std=1.0, max_disturbance=2.0,
                             penalty="quadratic")
 
 CONFIG = ExperimentConfig(

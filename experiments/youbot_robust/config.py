@@ -9,10 +9,11 @@ Adversary settings, and why (docs/youbot_gps.md):
 - |v_i| <= 2 N m (max_disturbance, in units of the disturbance scale, 1 N m for the youBot):
   the motors' own range. Unbounded, the adversary at small gamma pushes the base hundreds of
   metres, and its objective is then dominated by its own runaway;
-- kl_step 0.1 and an initial standard deviation of 0.3 N m, as the protagonist's (the peg's
-  1.0 makes the adversary overshoot and the sweep non-monotone);
+- kl_step 0.1 (the peg's 1.0 makes the adversary overshoot), and an initial standard deviation
+  of 1 N m: a brittleness test should search hard (with 0.3 N m the adversary finds the
+  policy's weak spots only at smaller gammas, and gamma* comes out 0.8 instead of 1.5);
 - acceptance: the policy reaches its goal (final distance < 0.1 m) on all 4 training goals.
-The gammas bracket the transition: at 10 the policy is unaffected, at 0.1 it fails.
+The gammas bracket the transition: at 30 the policy is unaffected, at 0.1 it fails.
 """
 
 from gps_idg.algorithms.gps import AdversaryConfig, GPSConfig
@@ -27,9 +28,9 @@ TASK = TaskConfig(env="youbot", train_conditions=(0, 1, 2, 3), heldout_condition
 GPS = GPSConfig(algorithm="mdgps", iterations=15, num_samples=5, kl_step=0.1, init_mode="gaussian",
                 init=InitLQRConfig(init_var=0.1))
 
-GAMMAS = (0.1, 0.3, 0.5, 0.6, 0.7, 0.8, 1.0, 3.0, 10.0)
+GAMMAS = (0.1, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 10.0, 30.0)
 
-ADVERSARY = AdversaryConfig(iterations=11, num_samples=5, kl_step=0.1, init_std=0.3, max_disturbance=2.0,
+ADVERSARY = AdversaryConfig(iterations=11, num_samples=5, kl_step=0.1, init_std=1.0, max_disturbance=2.0,
                             penalty="quadratic")
 
 CONFIG = ExperimentConfig(

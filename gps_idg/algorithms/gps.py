@@ -1,4 +1,4 @@
-"""The GPS outer loop: `traj_opt`, `mdgps`, and the adversary of the brittleness test.
+"""The GPS outer loop: `traj_opt`, `mdgps`, `mdgps_idg`, and the adversary of the brittleness test.
 
 This is the one module that wires the pieces together (envs -> sampling -> dynamics fit -> C-step
 -> S-step -> logging). Each algorithm's `iteration()` reads as the outline of the method:
@@ -6,6 +6,8 @@ This is the one module that wires the pieces together (envs -> sampling -> dynam
     traj_opt:   sample -> fit dynamics -> cost -> step size -> C-step (KL to previous controller)
     mdgps:      sample -> fit dynamics -> cost -> [first: S-step] -> linearise policy
                 -> step size -> C-step (KL to the linearised policy) -> S-step -> evaluate
+    mdgps_idg:  as mdgps, with the game's adversary v in the samples, dynamics over [x, u, v], the
+                penalty -gamma g(v) in the cost and the KL-constrained game as the C-step
     adversary:  sample with the frozen policy plus the adversary's v -> fit closed-loop dynamics
                 over [x, v] -> adversary cost -c + gamma g -> step size -> C-step on v
 
@@ -504,18 +506,16 @@ def _mean_metric(values: np.ndarray) -> float:
 
 
 class GPS:
-    """Guided policy search on one task: `traj_opt` or `mdgps` (see the module docstring).
+    """Guided policy search on one task: `traj_opt`, `mdgps` or `mdgps_idg` (module docstring).
 
     Args:
       config: the loop's settings.
       task: environment, conditions, horizon, cost.
       seed: seeds every random draw (sampling, mixtures, network, minibatches).
       monitor: an optional `gps_idg.monitor.Monitor` for TensorBoard.
-      progress: show a progress bar.
     """
 
-    def __init__(self, config: GPSConfig, task: TaskConfig, seed: int, monitor: Any = None,
-                 progress: bool = False):
+    def __init__(self, config: GPSConfig, task: TaskConfig, seed: int, monitor: Any = None):
         self.config, self.task, self.seed = config, task, int(seed)
         self.monitor = monitor
         self.envs = make_envs(task, task.train_conditions, self.seed)
@@ -558,7 +558,6 @@ class GPS:
                                   for _ in self.envs]
         self.iteration_index = 0
         self.history: list[dict] = []
-        self.progress = progress
 
     @property
     def M(self) -> int:

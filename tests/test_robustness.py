@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gps_idg import run
-from gps_idg.algorithms.robustness import closed_loop_hinf_sq, critical_gamma, gamma_star
+from gps_idg.algorithms.robustness import closed_loop_hinf_sq, critical_gamma, gamma_star, pooled
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,6 +37,27 @@ def test_gamma_star_reads_the_accepted_tail():
     assert gamma_star([1, 2], [False, False]) is None
 
 
+def test_pooling_adversaries_gives_the_upper_envelope():
+    """Each gamma gets the best adversary of the whole sweep: cost and effort become monotone."""
+    rng = np.random.default_rng(0)
+    gammas = [0.01, 0.1, 1.0, 10.0]
+    done = {}
+    for g in gammas:
+        cost, effort = rng.uniform(0, 100, 3), rng.uniform(0, 10, 3)
+        done[g] = {"gamma": g, "policy_cost": cost.tolist(), "effort": effort.tolist(),
+                   "objective": (cost - g * effort).tolist(), "success": (cost < 50).tolist(),
+                   "final_distance": (cost / 100).tolist(), "best_iteration": [1, 2, 3], "history": []}
+    best = pooled(done)
+    for m in range(3):
+        cost = [best[g]["policy_cost"][m] for g in gammas]
+        effort = [best[g]["effort"][m] for g in gammas]
+        assert cost == sorted(cost, reverse=True) and effort == sorted(effort, reverse=True)
+        for g in gammas:  # the optimum over all candidates, and never below the gamma's own
+            options = [done[h]["policy_cost"][m] - g * done[h]["effort"][m] for h in gammas]
+            assert best[g]["objective"][m] == pytest.approx(max(options))
+            assert best[g]["objective"][m] >= done[g]["objective"][m]
+
+
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     root = tmp_path_factory.mktemp("rob")
@@ -57,9 +78,11 @@ def test_sweep_outputs(sweep):
     for key in ("gammas", "per_gamma", "gamma_star", "robustness_margin", "nominal_cost", "largest_gamma_cost_ratio"):
         assert key in res
     per = res["per_gamma"]
-    # the adversary's effort falls as gamma grows, and at gamma = 1e4 the policy is unaffected
+    # the adversary's effort and the policy's cost fall as gamma grows (the pooled curve is
+    # monotone), and at gamma = 1e4 the policy is unaffected
     assert per[0]["effort"] > per[-1]["effort"]
-    assert per[0]["policy_cost"] >= per[-1]["policy_cost"] - 1e-6 * abs(per[-1]["policy_cost"])
+    for a, b in zip(per[:-1], per[1:]):
+        assert a["effort"] >= b["effort"] and a["policy_cost"] >= b["policy_cost"] - 1e-9
     assert abs(res["largest_gamma_cost_ratio"] - 1.0) < 0.1
     # the reported adversary is the best one found, never worse than doing nothing
     nominal = np.array(res["nominal"]["policy_cost"])

@@ -61,6 +61,9 @@ class RobustnessConfig:
     """Extra gammas tried by geometric bisection around gamma* (0: the sweep only)."""
     policy_checkpoint: str = ""
     """A run directory (or its checkpoint.pt) whose trained policy to test; "" trains it here."""
+    pool_adversaries: bool = True
+    """Report, per gamma and condition, the best adversary found at any gamma of the sweep
+    (`pooled`): every adversary is admissible at every gamma. False: each gamma's own only."""
 
     def __post_init__(self) -> None:
         require(len(self.gammas) > 0, "gammas", "needs at least one gamma")
@@ -187,6 +190,39 @@ def _map(fn, payloads: list[dict], workers: int, progress: bool, desc: str) -> l
 # --------------------------------------------------------------------------------------------
 
 
+_PER_CONDITION = ("objective", "policy_cost", "effort", "success", "final_distance", "best_iteration")
+
+
+def pooled(done: dict[float, dict]) -> dict[float, dict]:
+    """Per gamma and condition, the best of all adversaries found in the sweep.
+
+    Every adversary is a valid disturbance at every gamma, and its noiseless rollout, hence its
+    task cost c_j and effort g_j, does not depend on gamma. So for gamma_i and each condition the
+    adversary maximising c_j - gamma_i g_j over every gamma's result j is a better estimate of the
+    optimum than gamma_i's own local search alone. The maximiser of this upper envelope of lines
+    moves to smaller effort and cost as gamma grows, so the pooled curve is monotone.
+    `source_gamma` records, per condition, whose adversary was used.
+    """
+    gammas = sorted(done)
+    out = {}
+    for gi in gammas:
+        res = {k: np.array(done[gi][k], dtype=float if k not in ("success", "best_iteration") else None)
+               for k in _PER_CONDITION}
+        res["source_gamma"] = np.full(res["policy_cost"].shape, gi)
+        for gj in gammas:
+            cand = done[gj]
+            obj = np.asarray(cand["policy_cost"], float) - gi * np.asarray(cand["effort"], float)
+            better = obj > res["objective"] + 1e-12 * np.abs(res["objective"])
+            if not better.any():
+                continue
+            for k in ("policy_cost", "effort", "success", "final_distance", "best_iteration"):
+                res[k] = np.where(better, np.asarray(cand[k]), res[k])
+            res["objective"] = np.where(better, obj, res["objective"])
+            res["source_gamma"] = np.where(better, gj, res["source_gamma"])
+        out[gi] = {**done[gi], **{k: v.tolist() for k, v in res.items()}}
+    return out
+
+
 def _load_policy_state(path: str) -> dict:
     p = Path(path)
     if p.is_dir():
@@ -211,8 +247,7 @@ def _row(result: dict, min_success: int) -> dict:
         "effort": float(np.mean(result["effort"])),
         "sample_objective_last": float(np.mean(result["history"][-1]["sample_objective"])),
         "accepted": accepted(success, min_success),
-        "per_condition": {k: result[k] for k in ("objective", "policy_cost", "effort", "success", "final_distance",
-                                                 "best_iteration")},
+        "per_condition": {k: result[k] for k in _PER_CONDITION + ("source_gamma",) if k in result},
     }
 
 
@@ -309,7 +344,8 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         done[float(r["gamma"])] = r
     checkpoint.save(partial, {"results": list(done.values())})
 
-    rows = [_row(done[g], rob.min_success) for g in gammas]
+    best = pooled(done) if rob.pool_adversaries else done
+    rows = [_row(best[g], rob.min_success) for g in gammas]
     star = gamma_star([r["gamma"] for r in rows], [r["accepted"] for r in rows])
     refined = star
     if rob.bisection_steps and star is not None:
@@ -317,8 +353,9 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         lo, hi = (max(failing) if failing else None), star
         for _ in range(rob.bisection_steps if lo is not None else 0):
             mid = float(np.sqrt(lo * hi))
-            r = done.get(mid) or _map(_run_gamma, [{**base, "gamma": mid}], 1, False, "")[0]
-            done[mid] = r
+            if mid not in done:
+                done[mid] = _map(_run_gamma, [{**base, "gamma": mid}], 1, False, "")[0]
+            r = (pooled(done) if rob.pool_adversaries else done)[mid]
             if accepted(r["success"], rob.min_success):
                 hi = mid
             else:

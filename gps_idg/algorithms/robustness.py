@@ -398,5 +398,6 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         "largest_gamma_cost_ratio": largest["policy_cost"] / nominal_cost if nominal_cost else None,
         "min_success": rob.min_success,
         "bisection": sorted((float(g), accepted(r["success"], rob.min_success))
-                            for g, r in done.items() if g not in gammas),
+                            for g, r in (pooled(done) if rob.pool_adversaries else done).items()
+                            if g not in gammas),
     }

@@ -378,3 +378,13 @@ def test_errors_are_clear():
         game_cstep.kl_constrained_game_step(dyn, Cm, cv, ref[0], 1.0)
     with pytest.raises(ValueError, match="u_covariance"):
         game_cstep.GameCStepConfig(u_covariance="quu")
+
+
+def test_step_errors_survive_a_trip_to_a_worker_process():
+    """Sweep workers send these errors back pickled; they must keep their fields and message."""
+    import pickle
+
+    for err in (game_cstep.UnboundedAdversaryError(3, 0.5), cstep.NonPositiveDefiniteError(1, 1e16)):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and (back.condition, back.eta) == (err.condition, err.eta)
+        assert str(back) == str(err)

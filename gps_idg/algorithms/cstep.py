@@ -36,6 +36,7 @@ from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 __all__ = [
     "CStepConfig",
     "CStepResult",
+    "ConditionStepError",
     "NonPositiveDefiniteError",
     "StepSizeConfig",
     "kl_epsilon",
@@ -45,6 +46,7 @@ __all__ = [
     "laplace_cost",
     "step_improvements",
     "new_step_mult",
+    "affine_substitution",
 ]
 
 
@@ -93,20 +95,31 @@ class CStepResult:
     """[..., T, dXU, dXU] state-action covariances of the new controller under the fitted dynamics."""
 
 
-class NonPositiveDefiniteError(ValueError):
-    """Q~_uu stayed non positive definite for every eta up to the bound."""
+class ConditionStepError(ValueError):
+    """A C-step that failed for one condition (flat batch index) at an eta; picklable across
+    worker processes. Subclasses say what failed in `describe`."""
 
     def __init__(self, condition: int, eta: float):
         self.condition = condition
         self.eta = eta
-        super().__init__(
-            f"C-step: Q_uu is not positive definite for condition {condition} even at "
-            f"eta = {eta:.3g} (the bound max_eta is reached); check that the fitted dynamics "
-            "and the cost are reasonably well conditioned"
-        )
+        super().__init__(self.describe(condition, eta))
 
-    def __reduce__(self):  # picklable across worker processes
+    @staticmethod
+    def describe(condition: int, eta: float) -> str:
+        return f"C-step failed for condition {condition} at eta = {eta:.3g}"
+
+    def __reduce__(self):
         return (type(self), (self.condition, self.eta))
+
+
+class NonPositiveDefiniteError(ConditionStepError):
+    """Q~_uu stayed non positive definite for every eta up to the bound."""
+
+    @staticmethod
+    def describe(condition: int, eta: float) -> str:
+        return (f"C-step: Q_uu is not positive definite for condition {condition} even at "
+                f"eta = {eta:.3g} (the bound max_eta is reached); check that the fitted dynamics "
+                "and the cost are reasonably well conditioned")
 
 
 @dataclass(frozen=True)
@@ -192,12 +205,23 @@ def _relative_coordinates(
     Tm[..., dX:, dX:] = np.eye(dU)
     Tm[..., dX:, :dX] = K
     c0 = np.concatenate([np.zeros(k.shape[:-1] + (dX,)), k], axis=-1)
+    Fm_r, fv_r, Cm_r, cv_r, _ = affine_substitution(Tm, c0, Fm, fv, Cm, cv)
+    return Fm_r, fv_r, lqr.sym(Cm_r), cv_r
+
+
+def affine_substitution(
+    Tm: np.ndarray, c0: np.ndarray, Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Linear dynamics and a quadratic cost in new variables y, where z = Tm y + c0.
+
+    x' = Fm z + fv and 0.5 z'Cm z + z'cv become x' = (Fm Tm) y + (fv + Fm c0) and
+    0.5 y'(Tm'Cm Tm) y + y'Tm'(cv + Cm c0) + const; the last output, Cm c0, gives that constant
+    (c0'cv + 0.5 c0'Cm c0) to callers that track it.
+    """
     Tt = np.swapaxes(Tm, -1, -2)
-    Fm_r = Fm @ Tm
-    fv_r = fv + np.einsum("...ij,...j->...i", Fm, c0)
-    Cm_r = lqr.sym(Tt @ Cm @ Tm)
-    cv_r = np.einsum("...ij,...j->...i", Tt, cv + np.einsum("...ij,...j->...i", Cm, c0))
-    return Fm_r, fv_r, Cm_r, cv_r
+    Cc0 = np.einsum("...ij,...j->...i", Cm, c0)
+    return Fm @ Tm, fv + np.einsum("...ij,...j->...i", Fm, c0), Tt @ Cm @ Tm, \
+        np.einsum("...ij,...j->...i", Tt, cv + Cc0), Cc0
 
 
 def _precision_to_covar(chol_prec: np.ndarray) -> np.ndarray:

@@ -45,6 +45,7 @@ import numpy as np
 from gps_idg.algorithms import lqr
 from gps_idg.algorithms.cstep import (
     CStepConfig,
+    ConditionStepError,
     NonPositiveDefiniteError,
     _controller_arrays,
     _kl_terms,
@@ -156,17 +157,14 @@ class GameCStepResult:
     """[..., T, dZ, dZ] closed-loop covariances of z of the returned pair."""
 
 
-class UnboundedAdversaryError(ValueError):
+class UnboundedAdversaryError(ConditionStepError):
     """The adversary's problem (Q~_vv < 0) fails at every eta the search may use."""
 
-    def __init__(self, condition: int, eta: float):
-        self.condition = condition
-        self.eta = eta
-        super().__init__(
-            f"game C-step: the adversary's problem is unbounded (Q_vv not negative definite) for "
-            f"condition {condition} at every admissible eta down to {eta:.3g}; gamma is below the "
-            "critical value for this step: raise gamma"
-        )
+    @staticmethod
+    def describe(condition: int, eta: float) -> str:
+        return (f"game C-step: the adversary's problem is unbounded (Q_vv not negative definite) for "
+                f"condition {condition} at every admissible eta down to {eta:.3g}; gamma is below the "
+                "critical value for this step: raise gamma")
 
 
 # ---------------------------------------------------------------------- problem set-up

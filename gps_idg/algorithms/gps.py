@@ -245,12 +245,9 @@ def substitute_adversary(dyn: LinearGaussianDynamics, Cm: np.ndarray, cv: np.nda
     Tm[..., :dXU, :dXU] = np.eye(dXU)
     Tm[..., dXU:, :dX] = Kv
     c0 = np.concatenate([np.zeros(kv.shape[:-1] + (dXU,)), kv], axis=-1)
-    Tt = np.swapaxes(Tm, -1, -2)
-    Cc0 = np.einsum("...ij,...j->...i", Cm, c0)
-    dyn_xu = LinearGaussianDynamics(Fm=dyn.Fm @ Tm, fv=dyn.fv + np.einsum("...ij,...j->...i", dyn.Fm, c0),
-                                    dyn_covar=dyn.dyn_covar, x0mu=dyn.x0mu, x0sigma=dyn.x0sigma)
-    Cm_xu = Tt @ Cm @ Tm
-    cv_xu = np.einsum("...ij,...j->...i", Tt, cv + Cc0)
+    Fm_xu, fv_xu, Cm_xu, cv_xu, Cc0 = cstep_lib.affine_substitution(Tm, c0, dyn.Fm, dyn.fv, Cm, cv)
+    dyn_xu = LinearGaussianDynamics(Fm=Fm_xu, fv=fv_xu, dyn_covar=dyn.dyn_covar, x0mu=dyn.x0mu,
+                                    x0sigma=dyn.x0sigma)
     cc_xu = cc + np.sum(cv * c0, axis=-1) + 0.5 * np.sum(c0 * Cc0, axis=-1)
     return dyn_xu, Cm_xu, cv_xu, cc_xu
 
@@ -582,19 +579,15 @@ class GPS:
 
     def _cost(self, cost_fns: Sequence[costs_lib.TrajectoryCost], X_all: np.ndarray, U: np.ndarray,
               V: np.ndarray | None = None):
-        """Per-condition derivatives stacked to [M, N, T] (running) and [M, N] (final); with V,
-        w.r.t. w = [u; v] and with the game's penalty -gamma g(v) added."""
-        parts = [fn(X_all[m], U[m], None if V is None else V[m]) for m, fn in enumerate(cost_fns)]
-        run = _stack_derivatives([p[0] for p in parts])
-        fin = _stack_derivatives([p[1] for p in parts])
+        """`condition_costs`; with V, w.r.t. w = [u; v] and the game's -gamma g(v) added."""
+        run, fin = condition_costs(cost_fns, X_all, U, V)
         if V is not None:
             run = run + self.penalty(X_all[..., :-1, :], U, V)
         return run, fin
 
     def total_cost(self, cost_fns, samples: sampling.Samples) -> np.ndarray:
         """Total cost [M, N] of each rollout."""
-        X_all = samples.X_all
-        return np.stack([fn.total(X_all[m], samples.U[m]) for m, fn in enumerate(cost_fns)])
+        return total_costs(cost_fns, samples)
 
     def _targets(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local controllers' mean actions [M, N, T, dU] at X [M, N, T, dX] and precisions."""
@@ -678,7 +671,6 @@ class GPS:
             reference = sampled_from
 
         tic = time.perf_counter()
-        step_mult = self.local.step_mult.copy()
         if self.game:  # the step-size rule on the closed loop with this iteration's adversary
             dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
                                                                self.adversary, self.dU)
@@ -790,6 +782,20 @@ class GPS:
             for prior, s in zip(self.policy_priors, state["policy_priors"]):
                 prior.X, prior.obs = s["X"], s["obs"]
                 _load_mixture_state(prior.mixture, s["mixture"])
+
+
+def condition_costs(cost_fns: Sequence[costs_lib.TrajectoryCost], X_all: np.ndarray, U: np.ndarray,
+                    V: np.ndarray | None = None) -> tuple[costs_lib.CostDerivatives, costs_lib.CostDerivatives]:
+    """Each condition's cost derivatives on its rollouts X_all [M, N, T+1, dX], U [M, N, T, dU]
+    (and V), stacked to [M, N, T] (running) and [M, N] (final)."""
+    parts = [fn(X_all[m], U[m], None if V is None else V[m]) for m, fn in enumerate(cost_fns)]
+    return _stack_derivatives([p[0] for p in parts]), _stack_derivatives([p[1] for p in parts])
+
+
+def total_costs(cost_fns: Sequence[costs_lib.TrajectoryCost], samples: sampling.Samples) -> np.ndarray:
+    """Total task cost [M, N] of each rollout, with each condition's own cost."""
+    X_all = samples.X_all
+    return np.stack([fn.total(X_all[m], samples.U[m]) for m, fn in enumerate(cost_fns)])
 
 
 def _stack_derivatives(parts: Sequence[costs_lib.CostDerivatives]) -> costs_lib.CostDerivatives:
@@ -915,24 +921,18 @@ class Adversary:
                                       config.step, config.cstep)
         wv = penalty_weights(task, config, self.dV)
         self.penalty = costs_lib.DisturbancePenalty(gamma=self.gamma, form=config.penalty, wv=wv)
+        self._unit_penalty = dataclasses.replace(self.penalty, gamma=1.0)
         self.history: list[dict] = []
 
     def _effort(self, V: np.ndarray) -> np.ndarray:
-        """g(v_t) summed over time [M, N] (penalty divided by gamma, so it does not depend on it)."""
-        d = costs_lib.DisturbancePenalty(gamma=1.0, form=self.config.penalty, wv=self.penalty.wv)
+        """g(v_t) summed over time [M, N] (the penalty at gamma = 1, so it does not depend on gamma)."""
         zeros_u = np.zeros(V.shape[:-1] + (self.dU,))
-        return -d(np.zeros(V.shape[:-1] + (self.dX,)), zeros_u, V).l.sum(-1)
-
-    def _task_cost(self, samples: sampling.Samples) -> np.ndarray:
-        X_all = samples.X_all
-        return np.stack([fn.total(X_all[m], samples.U[m]) for m, fn in enumerate(self.cost_fns)])
+        return -self._unit_penalty(np.zeros(V.shape[:-1] + (self.dX,)), zeros_u, V).l.sum(-1)
 
     def _quadratic(self, samples: sampling.Samples) -> Quadratic:
         """Expansion of -c(x, pi(x)) + gamma g(v) in (x, v), averaged over samples."""
         X_all, U, V = samples.X_all, samples.U, samples.V
-        parts = [fn(X_all[m], U[m]) for m, fn in enumerate(self.cost_fns)]
-        run = _stack_derivatives([p[0] for p in parts])
-        fin = _stack_derivatives([p[1] for p in parts])
+        run, fin = condition_costs(self.cost_fns, X_all, U)
         J = self.policy_jacobian(samples.X)  # [M, N, T, dU, dX]
         Jt = np.swapaxes(J, -1, -2)
         lx = run.lx + np.einsum("...ji,...j->...i", J, run.lu)
@@ -956,7 +956,7 @@ class Adversary:
     def evaluate(self) -> dict[str, Any]:
         """The policy against the noiseless (mean) adversary: objective, cost, success, effort."""
         s = self._rollouts(noiseless=True)
-        cost = self._task_cost(s)[:, 0]
+        cost = total_costs(self.cost_fns, s)[:, 0]
         effort = self._effort(s.V)[:, 0]
         metrics = _metrics(self.envs, s)
         return {
@@ -973,7 +973,7 @@ class Adversary:
             Cm, cv, cc = fold_final_cost(q, self.local.dynamics)
             self.local.adjust_step(sampled_from, Cm, cv, cc)
             res = self.local.c_step(sampled_from, Cm, cv)
-            cost = self._task_cost(samples)
+            cost = total_costs(self.cost_fns, samples)
             effort = self._effort(samples.V)
             record = {
                 "sample_objective": (cost - self.gamma * effort).mean(1),

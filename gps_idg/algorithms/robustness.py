@@ -18,6 +18,7 @@ serial run.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import csv
 import io
 import multiprocessing
@@ -108,39 +109,12 @@ def _policy_tools(policy: Any, observation: Any):
     return act, jacobian
 
 
-def _run_gamma(payload: dict) -> dict:
-    """Train and evaluate the adversary of one gamma (picklable for worker processes)."""
+@contextlib.contextmanager
+def _frozen_policy(payload: dict):
+    """The training environments, their costs and the frozen network (act, jacobian) of a payload,
+    with torch on one thread (the same arithmetic in worker processes and in-process)."""
     import torch
 
-    from gps_idg.algorithms.gps import Adversary
-    from gps_idg.policies.neural import GaussianMLPPolicy
-    from gps_idg.tasks import Observation, build_cost, make_envs
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the same arithmetic in workers and in-process
-    try:
-        task, cfg, seed, gamma = payload["task"], payload["adversary"], payload["seed"], payload["gamma"]
-        envs = make_envs(task, task.train_conditions, seed)
-        cost_fns = [build_cost(task, env) for env in envs]
-        observation = Observation.for_envs(task, envs)
-        policy = GaussianMLPPolicy(observation.dO, envs[0].dU, payload["policy_config"])
-        policy.load_state_dict(payload["policy_state"])
-        policy.eval()
-        act, jac = _policy_tools(policy, observation)
-        adversary = Adversary(act, jac, envs, cost_fns, gamma, cfg, task, seed)
-        result = adversary.run()
-        return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()},
-                "history": adversary.history}
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _nominal(payload: dict) -> dict:
-    """The policy without any disturbance: cost, success, distance per condition."""
-    import torch
-
-    from gps_idg import sampling
-    from gps_idg.algorithms.gps import _metrics
     from gps_idg.policies.neural import GaussianMLPPolicy
     from gps_idg.tasks import Observation, build_cost, make_envs
 
@@ -153,14 +127,37 @@ def _nominal(payload: dict) -> dict:
         observation = Observation.for_envs(task, envs)
         policy = GaussianMLPPolicy(observation.dO, envs[0].dU, payload["policy_config"])
         policy.load_state_dict(payload["policy_state"])
-        act, _ = _policy_tools(policy, observation)
-        s = sampling.sample_noiseless(envs, act)
-        cost = np.array([fn.total(s.X_all[m], s.U[m])[0] for m, fn in enumerate(cost_fns)])
-        metrics = _metrics(envs, s)
-        return {"policy_cost": cost.tolist(), "success": metrics["success"].tolist(),
-                "final_distance": metrics["distance"].tolist()}
+        policy.eval()
+        act, jac = _policy_tools(policy, observation)
+        yield envs, cost_fns, act, jac
     finally:
         torch.set_num_threads(threads)
+
+
+def _run_gamma(payload: dict) -> dict:
+    """Train and evaluate the adversary of one gamma (picklable for worker processes)."""
+    from gps_idg.algorithms.gps import Adversary
+
+    gamma = payload["gamma"]
+    with _frozen_policy(payload) as (envs, cost_fns, act, jac):
+        adversary = Adversary(act, jac, envs, cost_fns, gamma, payload["adversary"], payload["task"],
+                              payload["seed"])
+        result = adversary.run()
+    return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()},
+            "history": adversary.history}
+
+
+def _nominal(payload: dict) -> dict:
+    """The policy without any disturbance: cost, success, distance per condition."""
+    from gps_idg import sampling
+    from gps_idg.algorithms.gps import _metrics, total_costs
+
+    with _frozen_policy(payload) as (envs, cost_fns, act, _):
+        s = sampling.sample_noiseless(envs, act)
+        cost = total_costs(cost_fns, s)[:, 0]
+        metrics = _metrics(envs, s)
+    return {"policy_cost": cost.tolist(), "success": metrics["success"].tolist(),
+            "final_distance": metrics["distance"].tolist()}
 
 
 def _map(fn, payloads: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
@@ -344,8 +341,10 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         done[float(r["gamma"])] = r
     checkpoint.save(partial, {"results": list(done.values())})
 
-    best = pooled(done) if rob.pool_adversaries else done
-    rows = [_row(best[g], rob.min_success) for g in gammas]
+    def view() -> dict[float, dict]:
+        return pooled(done) if rob.pool_adversaries else done
+
+    rows = [_row(view()[g], rob.min_success) for g in gammas]
     star = gamma_star([r["gamma"] for r in rows], [r["accepted"] for r in rows])
     refined = star
     if rob.bisection_steps and star is not None:
@@ -355,7 +354,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
             mid = float(np.sqrt(lo * hi))
             if mid not in done:
                 done[mid] = _map(_run_gamma, [{**base, "gamma": mid}], 1, False, "")[0]
-            r = (pooled(done) if rob.pool_adversaries else done)[mid]
+            r = view()[mid]
             if accepted(r["success"], rob.min_success):
                 hi = mid
             else:
@@ -398,6 +397,6 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         "largest_gamma_cost_ratio": largest["policy_cost"] / nominal_cost if nominal_cost else None,
         "min_success": rob.min_success,
         "bisection": sorted((float(g), accepted(r["success"], rob.min_success))
-                            for g, r in (pooled(done) if rob.pool_adversaries else done).items()
+                            for g, r in view().items()
                             if g not in gammas),
     }

@@ -175,3 +175,34 @@ def test_robust_gps_runs_the_game_on_the_real_config(tmp_path):
     for i in its:
         kl, eps = np.array(i["kl"]), np.array(i["epsilon"])
         assert np.all((np.abs(kl - eps) < 0.1 * eps) | (kl < eps))
+
+
+@pytest.mark.parametrize("on_policy", [False, True])
+def test_on_and_off_policy_sampling(on_policy, monkeypatch):
+    """Off-policy MDGPS samples the local controllers; on-policy samples the noisy network from
+    the second iteration on (the first network is untrained), and still learns."""
+    from gps_idg import sampling
+    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+
+    seen = []
+    real = sampling.sample
+
+    def spy(envs, policy, *args, **kwargs):
+        seen.append(isinstance(policy, LinearGaussianPolicy))
+        return real(envs, policy, *args, **kwargs)
+
+    monkeypatch.setattr(sampling, "sample", spy)
+    cfg = GPSConfig(algorithm="mdgps", iterations=3, num_samples=4, sstep=SStepConfig(iterations=300),
+                    sample_on_policy=on_policy)
+    gps = GPS(cfg, TaskConfig(T=30), seed=0)
+    records = [gps.iteration() for _ in range(3)]
+    assert seen == ([True, False, False] if on_policy else [True, True, True])
+    assert records[-1]["cost_mean"] < records[0]["cost_mean"]
+    assert np.all(np.isfinite(records[-1]["train_cost"]))
+
+
+def test_on_policy_sampling_needs_a_network():
+    from gps_idg.config import ConfigError
+
+    with pytest.raises(ConfigError, match="sample_on_policy"):
+        GPSConfig(algorithm="traj_opt", sample_on_policy=True)

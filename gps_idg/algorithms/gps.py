@@ -136,6 +136,10 @@ class GPSConfig:
     experiment (the seed paper's 40 components are the dynamics prior's)."""
     evaluate_every: int = 1
     """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
+    sample_on_policy: bool = False
+    """mdgps: from the second iteration on, take the rollouts from the network policy with its
+    own (closed-form) noise instead of the local controllers (GPS's `sample_on_policy`);
+    False: off-policy, the local controllers' rollouts (the peg default)."""
     game: GameConfig = GameConfig()
     """The adversary of the game C-step (mdgps_idg only)."""
 
@@ -145,6 +149,8 @@ class GPSConfig:
         require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
         require(self.init_eta > 0, "init_eta", f"must be > 0, got {self.init_eta}")
         require(self.evaluate_every >= 1, "evaluate_every", f"must be >= 1, got {self.evaluate_every}")
+        require(not self.sample_on_policy or self.algorithm != "traj_opt", "sample_on_policy",
+                "needs a network policy (algorithm mdgps or mdgps_idg)")
         lo, hi = self.step.min_step_mult, self.step.max_step_mult
         require(lo <= self.init_step_mult <= hi, "init_step_mult",
                 f"must lie in [step.min_step_mult, step.max_step_mult] = [{lo}, {hi}]")
@@ -644,7 +650,9 @@ class GPS:
         itr, cfg, times = self.iteration_index, self.config, {}
         start = tic = time.perf_counter()
         sampled_from = self.local.controllers
-        samples = sampling.sample(self.envs, sampled_from, cfg.num_samples, self.rng, cfg.noise,
+        on_policy = cfg.sample_on_policy and itr > 0  # the first policy is not trained yet
+        rollout_policy = self.network_controller(self.observation) if on_policy else sampled_from
+        samples = sampling.sample(self.envs, rollout_policy, cfg.num_samples, self.rng, cfg.noise,
                                   adversary=None if self.adversary is None else bounded(self.adversary, self.bound))
         W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()

@@ -90,6 +90,19 @@ def test_sweep_outputs(sweep):
         assert np.all(np.array(row["per_condition"]["objective"]) >= nominal - 1e-9 * np.abs(nominal))
 
 
+def test_sweep_in_tensorboard(sweep):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(sweep[0] / "tb"))
+    acc.Reload()
+    scalars = acc.Tags()["scalars"]
+    for tag in ("robustness/adversary_objective", "robustness/policy_cost", "robustness/success_rate",
+                "robustness/effort", "robustness/log10_gamma"):
+        assert len(acc.Scalars(tag)) == 3, tag
+    assert any(t.startswith("adversary_") for t in scalars)
+    assert "robustness/chart" in acc.Tags()["images"]
+
+
 def test_parallel_equals_serial(sweep):
     serial, parallel = sweep
     a = json.loads((serial / "results.json").read_text())

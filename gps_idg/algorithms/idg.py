@@ -55,6 +55,7 @@ import functools
 
 import numpy as np
 
+from gps_idg.algorithms import kernels
 from gps_idg.algorithms.lqr import (
     _batch_major,
     _check_shapes,
@@ -64,6 +65,7 @@ from gps_idg.algorithms.lqr import (
     _q_all,
     _QStep,
     _safe_cholesky,
+    _terminal_arrays,
     _terminal_values,
     _value_constants,
     lqr_backward,
@@ -171,6 +173,7 @@ def game_backward(
     mu_v: float = 0.0,
     Vxx_final: np.ndarray | None = None,
     Vx_final: np.ndarray | None = None,
+    backend: str = "compiled",
 ) -> GameResult:
     """Backward pass of the zero-sum LQ game min_u max_v (module notation block).
 
@@ -180,6 +183,8 @@ def game_backward(
       dU: size of the minimiser's control; dV = dZ - dX - dU >= 1.
       mu_u, mu_v: >= 0; Quu + mu_u I and Qvv - mu_v I are used in the solve.
       Vxx_final, Vx_final: terminal value [..., dX, dX], [..., dX] (default zero).
+      backend: "compiled" (default: ``kernels.game_pass``) or "numpy" (the same recursion in
+        batched numpy calls; the reference the tests compare against).
 
     Returns:
       GameResult. At steps where the saddle condition fails (``bounded`` False), both players'
@@ -191,9 +196,13 @@ def game_backward(
     Yv = Lv^-1 [Qvx Qv], the maximised Q in (u, x) has u rows R~u = [Qux Qu] + Yv_u' Yv and
     Hessian S_u = Quu~ + Yv_u'Yv_u (Yv_u = Lv^-1 Qvu); with Lu Lu' = S_u and Yu = Lu^-1 R~u:
     [Ku ku] = -Lu^-T Yu, [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv), and Vxx = Qxx + Yv_x'Yv_x -
-    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three batched Cholesky factorisations per step
-    (Quu~ for the check, -Qvv~ and S_u with their inverses, ``lqr._CholWithInverse``).
+    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three Cholesky factorisations per step (Quu~ for
+    the check, -Qvv~ and S_u with their inverses); the numpy backend does each as one batched
+    LAPACK call (``lqr._CholWithInverse``), the compiled one runs the whole recursion in one
+    kernel call.
     """
+    if backend not in ("compiled", "numpy"):
+        raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
@@ -208,6 +217,16 @@ def game_backward(
     if mu_u < 0 or mu_v < 0:
         raise ValueError("mu_u and mu_v must be >= 0")
     lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
+    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
+    if backend == "compiled":
+        Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
+        out = kernels.game_pass(Fm_b, fv_b, Cm_b, cv_b, dU, mu_u, mu_v, Vxx_T, Vx_T)
+        Kw, kw, Vxx, Vx, u_ok, v_ok = (a.reshape(lead + a.shape[1:]) for a in out)
+        return GameResult(
+            Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:], Vxx=Vxx,
+            Vx=Vx, u_ok=u_ok, v_ok=v_ok, mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm_o, fv=fv_o,
+            Cm=Cm_o, cv=cv_o,
+        )
     Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
     Kw = np.empty((T, B, dW, dX))
     kw = np.empty((T, B, dW))
@@ -256,7 +275,6 @@ def game_backward(
             np.add(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[t])
             np.add(qz[:, :dX, 0], Z[:, :, dX], out=Vx[t])
 
-    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
     Kw = _batch_major(Kw, lead)
     kw = _batch_major(kw, lead)
     return GameResult(

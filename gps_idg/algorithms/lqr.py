@@ -52,6 +52,8 @@ from typing import Any
 
 import numpy as np
 
+from gps_idg.algorithms import kernels
+
 __all__ = [
     "LQRResult",
     "LinearGaussianGains",
@@ -298,23 +300,25 @@ def _check_shapes(Fm, fv, Cm, cv):
                                flat(cv, (T, n)))
 
 
+def _terminal_arrays(B, dX, lead, Vxx_final, Vx_final):
+    """Terminal value Vxx_T [B, dX, dX] (symmetrised), Vx_T [B, dX] (zeros by default)."""
+    Vxx_T = (np.zeros((B, dX, dX)) if Vxx_final is None else
+             np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)), lead + (dX, dX))
+             .reshape(B, dX, dX))
+    Vx_T = (np.zeros((B, dX)) if Vx_final is None else
+            np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX))
+    return Vxx_T, Vx_T
+
+
 def _terminal_values(B, T, dX, lead, Vxx_final, Vx_final):
     """Time-major value arrays Vxx [T+1, B, dX, dX], Vx [T+1, B, dX], terminal value filled.
 
-    The time loop writes one contiguous [B, ...] slice per step; results are returned as
+    The numpy time loop writes one contiguous [B, ...] slice per step; results are returned as
     [B, T+1, ...] views (``_batch_major``).
     """
     Vxx = np.empty((T + 1, B, dX, dX))
     Vx = np.empty((T + 1, B, dX))
-    if Vxx_final is None:
-        Vxx[T] = 0.0
-    else:
-        Vxx[T] = np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)),
-                                 lead + (dX, dX)).reshape(B, dX, dX)
-    if Vx_final is None:
-        Vx[T] = 0.0
-    else:
-        Vx[T] = np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX)
+    Vxx[T], Vx[T] = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
     return Vxx, Vx
 
 
@@ -350,6 +354,7 @@ def lqr_backward(
     reg: float = 0.0,
     Vxx_final: np.ndarray | None = None,
     Vx_final: np.ndarray | None = None,
+    backend: str = "compiled",
 ) -> LQRResult:
     """Finite-horizon time-varying LQR backward pass (see the module notation block).
 
@@ -362,6 +367,9 @@ def lqr_backward(
       reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
       Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
       Vx_final: terminal value gradient [..., dX] (default zero).
+      backend: "compiled" (default: the numba kernels of ``gps_idg.algorithms.kernels``) or
+        "numpy" (the same recursion in batched numpy calls; the reference the tests compare
+        against). The two agree to rounding.
 
     Returns:
       LQRResult. Where Q_uu + reg I is not positive definite at some step, ``pd`` is False there,
@@ -369,11 +377,14 @@ def lqr_backward(
       with finite numbers), ``Quu``/``Quu_chol`` hold the identity there, and ``pd_ok`` is False
       for that batch entry: its gains are not a solution. Nothing is raised.
 
-    Implementation: per step one batched Cholesky of Q_uu that also yields L^-T
-    (``_CholWithInverse``); with Y = L^-1 [Q_ux, Q_u]: [K, k] = -L^-T Y and
-    Vxx = Q_xx - Y_x'Y_x, Vx = Q_x - Y_x'y_1 (symmetric by construction). Only the gains, the
-    values and the factors are stored in the loop (fresh memory is slow to touch).
+    Implementation: per step one Cholesky factor L of Q_uu (+ reg I) and its inverse; with
+    Y = L^-1 [Q_ux, Q_u]: [K, k] = -L^-T Y and Vxx = Q_xx - Y_x'Y_x, Vx = Q_x - Y_x'y_1
+    (symmetric by construction). The numpy backend does each step as a few batched calls
+    (``_CholWithInverse`` yields L and L^-T in one LAPACK call); the compiled one runs the whole
+    recursion in one kernel call.
     """
+    if backend not in ("compiled", "numpy"):
+        raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
@@ -382,6 +393,14 @@ def lqr_backward(
         raise ValueError(f"Fm must be [..., T, dX, dX+dU] with dU > 0, got {Fm.shape}")
     lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
     dU = n - dX
+    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
+    if backend == "compiled":
+        Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
+        K, k, Vxx, Vx, L, Lit, pd = kernels.lqr_pass(Fm_b, fv_b, Cm_b, cv_b, reg, Vxx_T, Vx_T)
+        shaped = (a.reshape(lead + a.shape[1:]) for a in (K, k, Vxx, Vx, L, Lit, pd))
+        K, k, Vxx, Vx, L, Lit, pd = shaped
+        return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd,
+                         reg=float(reg), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o)
     Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
     K = np.empty((T, B, dU, dX))
     k = np.empty((T, B, dU))
@@ -413,7 +432,6 @@ def lqr_backward(
         Lall[t] = L
         Litall[t] = Lit
 
-    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
     return LQRResult(
         K=_batch_major(K, lead), k=_batch_major(k, lead), Vxx=_batch_major(Vxx, lead),
         Vx=_batch_major(Vx, lead), Quu_chol=_batch_major(Lall, lead),

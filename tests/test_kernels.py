@@ -1,0 +1,151 @@
+"""The compiled backward passes (gps_idg.algorithms.kernels) against the numpy reference.
+
+Every case runs through the public ``lqr_backward`` / ``game_backward`` with both backends, in
+both kernel layouts (rows: small batches or large states; lanes: batches of small problems),
+including padded lane groups, several groups, failing factorisations in single lanes,
+regularisation, terminal values and batch axes.
+"""
+
+import numpy as np
+import pytest
+
+from gps_idg.algorithms import kernels
+from gps_idg.algorithms.idg import game_backward
+from gps_idg.algorithms.lqr import lqr_backward
+
+LQR_FIELDS = ("K", "k", "Vxx", "Vx", "Quu_chol", "Linv_T", "pd", "Qtt", "Qt", "dV", "Vc")
+GAME_FIELDS = ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "u_ok", "v_ok", "Qtt", "dV", "Vc")
+
+
+def random_problem(rng, lead, T, dX, dW, game_dU=None, gamma=20.0):
+    """Random LQ problem with PD cost; for a game (game_dU set) the last dW - dU inputs get
+    -gamma I."""
+    n = dX + dW
+    Fm = rng.normal(size=lead + (T, dX, n)) * (0.6 / np.sqrt(n))
+    Fm[..., :dX] += np.eye(dX)
+    fv = rng.normal(size=lead + (T, dX)) * 0.1
+    W = rng.normal(size=lead + (T, n, n))
+    Cm = W @ np.swapaxes(W, -1, -2) / n + 0.1 * np.eye(n)
+    cv = rng.normal(size=lead + (T, n))
+    if game_dU is not None:
+        o = dX + game_dU
+        Cm[..., o:, :] = 0.0
+        Cm[..., :, o:] = 0.0
+        Cm[..., o:, o:] = -gamma * np.eye(n - o)
+        cv[..., o:] = rng.normal(size=lead + (T, n - o)) * 0.1
+    return Fm, fv, Cm, cv
+
+
+def assert_same(a, b, fields, rtol=1e-10):
+    for name in fields:
+        x, y = getattr(a, name), getattr(b, name)
+        if x.dtype == bool:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            scale = max(1.0, float(np.abs(y).max()))
+            np.testing.assert_allclose(x, y, rtol=0, atol=rtol * scale, err_msg=name)
+
+
+@pytest.mark.parametrize("B, dX, dU", [(1, 3, 2), (5, 4, 3), (8, 6, 4), (33, 5, 2), (9, 13, 3),
+                                       (3, 21, 4), (12, 22, 5)])
+@pytest.mark.parametrize("reg", [0.0, 0.3])
+def test_lqr_compiled_matches_numpy(B, dX, dU, reg):
+    rng = np.random.default_rng(B * 100 + dX)
+    Fm, fv, Cm, cv = random_problem(rng, (B,), 7, dX, dU)
+    Vf = rng.normal(size=(dX, dX))
+    kw = dict(reg=reg, Vxx_final=Vf @ Vf.T, Vx_final=rng.normal(size=dX))
+    ref = lqr_backward(Fm, fv, Cm, cv, backend="numpy", **kw)
+    res = lqr_backward(Fm, fv, Cm, cv, **kw)
+    assert ref.pd_ok.all()
+    assert_same(res, ref, LQR_FIELDS)
+
+
+@pytest.mark.parametrize("B, dX, dU, dV", [(1, 3, 2, 1), (6, 4, 2, 3), (8, 6, 4, 4),
+                                           (35, 3, 1, 2), (2, 14, 3, 3), (10, 20, 2, 2)])
+@pytest.mark.parametrize("mu", [0.0, 0.2])
+def test_game_compiled_matches_numpy(B, dX, dU, dV, mu):
+    rng = np.random.default_rng(B * 100 + dX + 7)
+    Fm, fv, Cm, cv = random_problem(rng, (B,), 6, dX, dU + dV, game_dU=dU, gamma=80.0)
+    kw = dict(mu_u=mu, mu_v=1.5 * mu, Vxx_final=np.eye(dX), Vx_final=rng.normal(size=dX))
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy", **kw)
+    res = game_backward(Fm, fv, Cm, cv, dU, **kw)
+    assert ref.bounded_all.all()
+    assert_same(res, ref, GAME_FIELDS)
+
+
+@pytest.mark.parametrize("B", [2, 16])  # rows and lanes
+def test_failing_steps_are_masked_per_problem(B):
+    """One problem with an indefinite Q_uu at one step, one with NaN input; the others are
+    untouched. A NaN pivot fails here (numpy's LAPACK lets it through, so the NaN problem is
+    compared on its flags only)."""
+    rng = np.random.default_rng(11)
+    dX, dU, T = 4, 3, 6
+    Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dU)
+    Cm[0, 3, dX:, dX:] = -50.0 * np.eye(dU)
+    Fm[-1, 1, 0, 0] = np.nan
+    ref = lqr_backward(Fm, fv, Cm, cv, backend="numpy")
+    res = lqr_backward(Fm, fv, Cm, cv)
+    np.testing.assert_array_equal(res.pd[:-1], ref.pd[:-1])
+    assert not res.pd[0, 3] and res.pd[0, 4]
+    assert not res.pd[-1, 0] and res.pd[-1, 1:].all()  # NaN enters Q_uu only at t = 0
+    assert res.pd_ok.sum() == B - 2
+    np.testing.assert_array_equal(res.K[0, 3], 0.0)
+    np.testing.assert_array_equal(res.Quu_chol[0, 3], np.eye(dU))
+    good = res.pd_ok
+    for name in ("K", "k", "Vxx", "Vx", "Quu_chol", "Linv_T"):
+        np.testing.assert_allclose(getattr(res, name)[good], getattr(ref, name)[good],
+                                   atol=1e-10, err_msg=name)
+    # The indefinite step of problem 0: value of u = 0 there, and the same recursion before it.
+    np.testing.assert_allclose(res.Vxx[0, :4], ref.Vxx[0, :4], atol=1e-10)
+    # Reference rows: with only the failing problem and one good one, rows and lanes agree.
+    small = lqr_backward(Fm[:2], fv[:2], Cm[:2], cv[:2])
+    np.testing.assert_allclose(small.Vxx[0], res.Vxx[0], atol=1e-10)
+
+
+@pytest.mark.parametrize("B", [3, 12])
+def test_game_unbounded_problem_masked_alone(B):
+    rng = np.random.default_rng(12)
+    dX, dU, dV, T = 3, 2, 2, 8
+    Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dU + dV, game_dU=dU, gamma=30.0)
+    Cm[1, :, dX + dU:, dX + dU:] = -1e-4 * np.eye(dV)  # adversary nearly free: unbounded
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy")
+    res = game_backward(Fm, fv, Cm, cv, dU)
+    np.testing.assert_array_equal(res.u_ok, ref.u_ok)
+    np.testing.assert_array_equal(res.v_ok, ref.v_ok)
+    assert not res.bounded_all[1] and res.bounded_all[0] and res.bounded_all[2:].all()
+    assert np.isfinite(res.Vxx).all()
+    assert_same(res, ref, ("Ku", "ku", "Kv", "kv", "Vxx", "Vx"))
+
+
+def test_result_does_not_depend_on_the_batch():
+    """Within a layout, a problem's result is bit-identical whatever batch it is solved in."""
+    rng = np.random.default_rng(13)
+    Fm, fv, Cm, cv = random_problem(rng, (40,), 9, 5, 3)
+    assert kernels.use_lanes(40, 5) and kernels.use_lanes(9, 5) and not kernels.use_lanes(3, 5)
+    big = lqr_backward(Fm, fv, Cm, cv)  # two groups of 20 lanes
+    mid = lqr_backward(Fm[17:26], fv[17:26], Cm[17:26], cv[17:26])  # one group of 9
+    np.testing.assert_array_equal(big.K[17:26], mid.K)
+    np.testing.assert_array_equal(big.Vxx[17:26], mid.Vxx)
+    one = lqr_backward(Fm[20], fv[20], Cm[20], cv[20])
+    few = lqr_backward(Fm[19:22], fv[19:22], Cm[19:22], cv[19:22])
+    np.testing.assert_array_equal(few.K[1], one.K)
+    np.testing.assert_allclose(one.K, big.K[20], rtol=0, atol=1e-12)
+
+
+def test_batch_axes_and_broadcasting():
+    rng = np.random.default_rng(14)
+    Fm, fv, Cm, cv = random_problem(rng, (), 5, 3, 2)
+    cv4 = rng.normal(size=(2, 4, 5, 5))
+    res = lqr_backward(Fm, fv, Cm, cv4)  # Fm, fv, Cm broadcast over the (2, 4) batch
+    ref = lqr_backward(np.broadcast_to(Fm, (2, 4) + Fm.shape), fv, Cm, cv4, backend="numpy")
+    assert res.K.shape == (2, 4, 5, 2, 3) and res.Vxx.shape == (2, 4, 6, 3, 3)
+    assert_same(res, ref, ("K", "k", "Vxx", "Vx", "pd"))
+
+
+def test_unknown_backend_is_an_error():
+    rng = np.random.default_rng(15)
+    Fm, fv, Cm, cv = random_problem(rng, (), 3, 2, 1)
+    with pytest.raises(ValueError, match="backend"):
+        lqr_backward(Fm, fv, Cm, cv, backend="torch")
+    with pytest.raises(ValueError, match="backend"):
+        game_backward(*random_problem(rng, (), 3, 2, 2, game_dU=1), 1, backend="c")

@@ -11,13 +11,15 @@ out, so per-call overhead, not arithmetic, set the speed of the numpy pass.
 
 Two layouts, chosen per call by ``use_lanes(B, dX)``:
 
-- **lanes** (batches of at least ``LANES_MIN_BATCH`` small problems, dX < ``BLAS_MIN_DX``): the
+- **lanes** (batches of at least ``LANES_MIN_BATCH`` problems with dX < ``LANES_MAX_DX``): the
   batch is split into the fewest groups of at most ``MAX_LANES`` problems (evenly; the last
-  group is padded with copies of the last problem, whose results are dropped) and each group is
-  moved into structure-of-arrays form, the problem as the last axis (F [groups, T, dX, n, W]).
-  Every scalar operation of the recursion is then a loop over the W lanes, contiguous in memory,
-  which LLVM vectorises. A lane's arithmetic does not depend on the lane, the group or W, and a
-  lane whose factorisation fails is masked on its own (its gains zeroed).
+  group's spare lanes repeat its last problem and their results are dropped), and each group is
+  worked in structure-of-arrays form, the problem as the last axis: each step's inputs are
+  gathered into lane buffers (F [dX, n, W], ...), and the outputs are written as
+  [groups, T, ..., W] arrays, returned as [B, T, ...] views. Every scalar operation of the
+  recursion is then a loop over the W lanes, contiguous in memory, which LLVM vectorises. A
+  lane's arithmetic does not depend on the lane, the group or W, and a lane whose factorisation
+  fails is masked on its own (its gains zeroed).
 - **rows** (everything else: single problems, small batches, large states): one problem at a
   time on the batch-major arrays, with the two Q products in BLAS (dgemm) from dX =
   ``BLAS_MIN_DX`` on, where BLAS beats the loops.
@@ -57,6 +59,26 @@ _INLINE = dict(cache=True, fastmath=_FM, inline="always")
 
 
 # --- The lanes family: W problems in lockstep, the problem as the last axis ---------------------
+
+
+@njit(**_INLINE)
+def _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c):
+    """Step t of the problems bs [W] into the lane buffers F [dX, n, W], f, C (lower triangle),
+    c; the lane index innermost, so the writes are contiguous."""
+    W = F.shape[-1]
+    dX, n = F.shape[0], F.shape[1]
+    for i in range(dX):
+        for lane in range(W):
+            f[i, lane] = fv[bs[lane], t, i]
+        for j in range(n):
+            for lane in range(W):
+                F[i, j, lane] = Fm[bs[lane], t, i, j]
+    for i in range(n):
+        for lane in range(W):
+            c[i, lane] = cv[bs[lane], t, i]
+        for j in range(i + 1):
+            for lane in range(W):
+                C[i, j, lane] = Cm[bs[lane], t, i, j]
 
 
 @njit(**_INLINE)
@@ -318,18 +340,25 @@ def _identity_lanes(ok, L, Li):
 
 
 @njit(**_JIT)
-def _lqr_lanes(F, f, C, c, reg, V, v, G, L, Li, ok):
+def _lqr_lanes(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok):
     """TV-LQR backward pass of the lane groups (``lqr.lqr_backward``'s recursion).
 
-    In: F [g, T, dX, n, W], f [g, T, dX, W], C [g, T, n, n, W], c [g, T, n, W], reg, and the
-    terminal value in V[:, T] [g, dX, dX, W], v[:, T] [g, dX, W]. Out: V, v at t < T,
+    In: the batch-major problems Fm [B, T, dX, n], fv [B, T, dX], Cm [B, T, n, n], cv [B, T, n]
+    (group g, lane l is problem min(g W + l, B - 1); each step is gathered into lane buffers),
+    reg, and the terminal value in V[:, T] [g, dX, dX, W], v[:, T] [g, dX, W]. Out: V, v at t < T,
     G [g, T, dU, dX+1, W] = [K k], L [g, T, dU, dU, W] (lower Cholesky factor of Q_uu + reg I),
     Li (its inverse), ok [g, T, W] (Q_uu + reg I PD). With Y = L^-1 [Q_ux Q_u]: [K k] = -L^-T Y;
     the value is Q_xx - Y_x'Y_x, q_x - Y_x'y when reg = 0, otherwise the exact value of the gains
     under the unregularised Q. Where Q_uu + reg I is not PD: zero gains, L = Li = I, and the
     value of u = 0.
     """
-    groups, T, dX, n, W = F.shape
+    B, T, dX, n = Fm.shape
+    groups, W = V.shape[0], V.shape[-1]
+    F = np.empty((dX, n, W))
+    f = np.empty((dX, W))
+    C = np.empty((n, n, W))
+    c = np.empty((n, W))
+    bs = np.empty(W, dtype=np.int64)
     dU = n - dX
     P = np.empty((dX, n, W))
     Vf = np.empty((dX, W))
@@ -342,8 +371,11 @@ def _lqr_lanes(F, f, C, c, reg, V, v, G, L, Li, ok):
         cols[j] = j
     cols[dX] = n
     for g in range(groups):
+        for lane in range(W):
+            bs[lane] = min(g * W + lane, B - 1)
         for t in range(T - 1, -1, -1):
-            _q_lanes(F[g, t], f[g, t], C[g, t], c[g, t], V[g, t + 1], v[g, t + 1], P, Vf, Q)
+            _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c)
+            _q_lanes(F, f, C, c, V[g, t + 1], v[g, t + 1], P, Vf, Q)
             okt = ok[g, t]
             okt[:] = True
             _chol_lanes(Q, dX, dX, dU, 1.0, reg, L[g, t], okt, s)
@@ -362,7 +394,7 @@ def _lqr_lanes(F, f, C, c, reg, V, v, G, L, Li, ok):
 
 
 @njit(**_JIT)
-def _game_lanes(F, f, C, c, dU, mu_u, mu_v, V, v, G, oku, okv):
+def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
     """Zero-sum LQ game backward pass of the lane groups (``idg.game_backward``'s recursion).
 
     z = [x; u; v] with dU minimiser and dV = n - dX - dU maximiser inputs. In: as
@@ -375,7 +407,13 @@ def _game_lanes(F, f, C, c, dU, mu_u, mu_v, V, v, G, oku, okv):
     unregularised Q. Where a factorisation fails, both players' gains are zero and the value is
     that of w = 0.
     """
-    groups, T, dX, n, W = F.shape
+    B, T, dX, n = Fm.shape
+    groups, W = V.shape[0], V.shape[-1]
+    F = np.empty((dX, n, W))
+    f = np.empty((dX, W))
+    C = np.empty((n, n, W))
+    c = np.empty((n, W))
+    bs = np.empty(W, dtype=np.int64)
     dV = n - dX - dU
     P = np.empty((dX, n, W))
     Vf = np.empty((dX, W))
@@ -402,9 +440,12 @@ def _game_lanes(F, f, C, c, dU, mu_u, mu_v, V, v, G, oku, okv):
     cols_u[dX] = dX + dU
     regularised = mu_u != 0.0 or mu_v != 0.0
     for g in range(groups):
+        for lane in range(W):
+            bs[lane] = min(g * W + lane, B - 1)
         for t in range(T - 1, -1, -1):
             Gt = G[g, t]
-            _q_lanes(F[g, t], f[g, t], C[g, t], c[g, t], V[g, t + 1], v[g, t + 1], P, Vf, Q)
+            _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c)
+            _q_lanes(F, f, C, c, V[g, t + 1], v[g, t + 1], P, Vf, Q)
             oku[g, t, :] = True
             okv[g, t, :] = True
             _chol_lanes(Q, dX, dX, dU, 1.0, mu_u, Lc, oku[g, t], s)
@@ -448,14 +489,16 @@ def _game_lanes(F, f, C, c, dU, mu_u, mu_v, V, v, G, oku, okv):
 
 
 @njit(**_INLINE)
-def _q_rows(F, f, C, c, V, v, P, Vf, Q):
-    """``_q_lanes`` for one problem: F [dX, n], f [dX], C [n, n], c [n], V [dX, dX], v [dX];
-    scratch P [dX, n], Vf [dX]; out: the augmented Q [n+1, n+1]."""
-    dX, n = F.shape
+def _q_rows(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q):
+    """``_q_lanes`` for problem b at step t, read straight from the batch-major inputs (Fm
+    [B, T, dX, n], ...; no per-step views, whose reference counting costs more than the
+    arithmetic at small sizes); V [dX, dX], v [dX] hold V_{t+1}; scratch P [dX, n], Vf [dX];
+    out: the augmented Q [n+1, n+1]."""
+    dX, n = Fm.shape[2], Fm.shape[3]
     for a in range(dX):
         s = v[a]
         for e in range(dX):
-            s += V[a, e] * f[e]
+            s += V[a, e] * fv[b, t, e]
         Vf[a] = s
         for j in range(n):
             P[a, j] = 0.0
@@ -463,28 +506,29 @@ def _q_rows(F, f, C, c, V, v, P, Vf, Q):
         while e + 3 < dX:
             w0, w1, w2, w3 = V[a, e], V[a, e + 1], V[a, e + 2], V[a, e + 3]
             for j in range(n):
-                P[a, j] += (w0 * F[e, j] + w1 * F[e + 1, j]) + (w2 * F[e + 2, j] + w3 * F[e + 3, j])
+                P[a, j] += ((w0 * Fm[b, t, e, j] + w1 * Fm[b, t, e + 1, j])
+                            + (w2 * Fm[b, t, e + 2, j] + w3 * Fm[b, t, e + 3, j]))
             e += 4
         while e < dX:
             w0 = V[a, e]
             for j in range(n):
-                P[a, j] += w0 * F[e, j]
+                P[a, j] += w0 * Fm[b, t, e, j]
             e += 1
     for i in range(n):
-        Q[i, n] = c[i]
+        Q[i, n] = cv[b, t, i]
         for j in range(i + 1):
-            Q[i, j] = C[i, j]
+            Q[i, j] = Cm[b, t, i, j]
     a = 0
     while a + 3 < dX:
         for i in range(n):
-            f0, f1, f2, f3 = F[a, i], F[a + 1, i], F[a + 2, i], F[a + 3, i]
+            f0, f1, f2, f3 = Fm[b, t, a, i], Fm[b, t, a + 1, i], Fm[b, t, a + 2, i], Fm[b, t, a + 3, i]
             Q[i, n] += (f0 * Vf[a] + f1 * Vf[a + 1]) + (f2 * Vf[a + 2] + f3 * Vf[a + 3])
             for j in range(i + 1):
                 Q[i, j] += (f0 * P[a, j] + f1 * P[a + 1, j]) + (f2 * P[a + 2, j] + f3 * P[a + 3, j])
         a += 4
     while a < dX:
         for i in range(n):
-            f0 = F[a, i]
+            f0 = Fm[b, t, a, i]
             Q[i, n] += f0 * Vf[a]
             for j in range(i + 1):
                 Q[i, j] += f0 * P[a, j]
@@ -501,9 +545,10 @@ def _mirror_q_rows(Q):
             Q[j, i] = Q[i, j]
 
 
-@njit(**_INLINE)
+@njit(**_JIT)
 def _q_rows_blas(F, f, C, c, V, v, Q):
-    """``_q_rows`` with the two products in BLAS (dgemm), for the larger state sizes."""
+    """``_q_rows`` with the two products in BLAS (dgemm), for the larger state sizes (F [dX, n],
+    f, C, c: one step of one problem)."""
     n = F.shape[1]
     X = F.T @ (V @ F)
     q = c + F.T @ (V @ f + v)
@@ -650,63 +695,94 @@ def _policy_value_rows(Q, o, G, V, v, N):
 
 
 @njit(**_INLINE)
-def _set_identity_rows(A):
-    m = A.shape[0]
-    for i in range(m):
-        for j in range(m):
-            A[i, j] = 1.0 if i == j else 0.0
+def _q_rows_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas):
+    if blas:
+        _q_rows_blas(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V, v, Q)
+    else:
+        _q_rows(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q)
+
+
+@njit(**_INLINE)
+def _load_rows(Vout, vout, b, t, V, v):
+    """V, v (local) = Vout[b, t], vout[b, t]."""
+    dX = V.shape[0]
+    for i in range(dX):
+        v[i] = vout[b, t, i]
+        for j in range(dX):
+            V[i, j] = Vout[b, t, i, j]
+
+
+@njit(**_INLINE)
+def _store_rows(V, v, G, b, t, Vout, vout, Gout):
+    """Vout[b, t], vout[b, t], Gout[b, t] = V, v, G (local)."""
+    dX = V.shape[0]
+    for i in range(dX):
+        vout[b, t, i] = v[i]
+        for j in range(dX):
+            Vout[b, t, i, j] = V[i, j]
+    for i in range(G.shape[0]):
+        for j in range(G.shape[1]):
+            Gout[b, t, i, j] = G[i, j]
 
 
 @njit(**_JIT)
-def _lqr_rows(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok, blas):
+def _lqr_rows(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     """``_lqr_lanes`` one problem at a time, on batch-major arrays: Fm [B, T, dX, n], fv, Cm,
-    cv, V [B, T+1, dX, dX] (terminal value in V[:, T]), v, G [B, T, dU, dX+1], L, Li
-    [B, T, dU, dU], ok [B, T]; ``blas``: the Q products in BLAS."""
+    cv, Vout [B, T+1, dX, dX] (terminal value in Vout[:, T]), vout, Gout [B, T, dU, dX+1],
+    Lout, Liout [B, T, dU, dU], ok [B, T]; ``blas``: the Q products in BLAS. The recursion runs
+    on local work arrays, written out once per step."""
     B, T, dX, n = Fm.shape
     dU = n - dX
     P = np.empty((dX, n))
     Vf = np.empty(dX)
     Q = np.zeros((n + 1, n + 1))
+    V = np.empty((dX, dX))
+    v = np.empty(dX)
+    L = np.empty((dU, dU))
+    Li = np.empty((dU, dU))
     Y = np.empty((dU, dX + 1))
+    G = np.empty((dU, dX + 1))
     N = np.empty((dU, dX + 1))
     cols = np.empty(dX + 1, dtype=np.int64)
     for j in range(dX):
         cols[j] = j
     cols[dX] = n
     for b in range(B):
+        _load_rows(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
-            if blas:
-                _q_rows_blas(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V[b, t + 1], v[b, t + 1], Q)
-            else:
-                _q_rows(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V[b, t + 1], v[b, t + 1],
-                        P, Vf, Q)
-            okt = _chol_rows(Q, dX, dX, dU, 1.0, reg, L[b, t])
+            _q_rows_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
+            okt = _chol_rows(Q, dX, dX, dU, 1.0, reg, L)
             ok[b, t] = okt
-            if not okt:
-                _zero_policy_rows(Q, G[b, t], V[b, t], v[b, t])
-                _set_identity_rows(L[b, t])
-                _set_identity_rows(Li[b, t])
-                continue
-            _inv_rows(L[b, t], Li[b, t])
-            _forward_rows(Li[b, t], Q, dX, cols, Y)
-            _backward_rows(Li[b, t], Y, G[b, t], -1.0)
-            if reg == 0.0:
-                _value_init_rows(Q, V[b, t], v[b, t])
-                _value_add_rows(Y, dX, -1.0, V[b, t], v[b, t])
-                _mirror_rows(V[b, t])
+            if okt:
+                _inv_rows(L, Li)
+                _forward_rows(Li, Q, dX, cols, Y)
+                _backward_rows(Li, Y, G, -1.0)
+                if reg == 0.0:
+                    _value_init_rows(Q, V, v)
+                    _value_add_rows(Y, dX, -1.0, V, v)
+                    _mirror_rows(V)
+                else:
+                    _policy_value_rows(Q, dX, G, V, v, N)
             else:
-                _policy_value_rows(Q, dX, G[b, t], V[b, t], v[b, t], N)
+                _zero_policy_rows(Q, G, V, v)
+            for i in range(dU):
+                for j in range(dU):
+                    Lout[b, t, i, j] = L[i, j] if okt else (1.0 if i == j else 0.0)
+                    Liout[b, t, i, j] = Li[i, j] if okt else (1.0 if i == j else 0.0)
+            _store_rows(V, v, G, b, t, Vout, vout, Gout)
 
 
 @njit(**_JIT)
-def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, blas):
+def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, blas):
     """``_game_lanes`` one problem at a time, on batch-major arrays (see ``_lqr_rows``):
-    G [B, T, dU+dV, dX+1], oku, okv [B, T]."""
+    Gout [B, T, dU+dV, dX+1], oku, okv [B, T]."""
     B, T, dX, n = Fm.shape
     dV = n - dX - dU
     P = np.empty((dX, n))
     Vf = np.empty(dX)
     Q = np.zeros((n + 1, n + 1))
+    V = np.empty((dX, dX))
+    v = np.empty(dX)
     Lc = np.empty((dU, dU))
     Lv = np.empty((dV, dV))
     Lvi = np.empty((dV, dV))
@@ -718,6 +794,7 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, blas):
     Gu = np.empty((dU, dX + 1))
     Gv = np.empty((dV, dX + 1))
     Tv = np.empty((dV, dX + 1))
+    G = np.empty((dU + dV, dX + 1))
     N = np.empty((dU + dV, dX + 1))
     cols_v = np.empty(dX + dU + 1, dtype=np.int64)  # x, u and constant columns of Q
     for j in range(dX + dU):
@@ -729,13 +806,9 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, blas):
     cols_u[dX] = dX + dU
     regularised = mu_u != 0.0 or mu_v != 0.0
     for b in range(B):
+        _load_rows(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
-            Gt = G[b, t]
-            if blas:
-                _q_rows_blas(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V[b, t + 1], v[b, t + 1], Q)
-            else:
-                _q_rows(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V[b, t + 1], v[b, t + 1],
-                        P, Vf, Q)
+            _q_rows_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
             u_ok = _chol_rows(Q, dX, dX, dU, 1.0, mu_u, Lc)
             v_ok = _chol_rows(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv)
             oku[b, t] = u_ok
@@ -752,32 +825,34 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, blas):
                         for jj in range(dX + dU + 1):
                             Ru[i, jj] += w * Yv[r, jj]
                 good = _chol_rows(Ru, 0, dX, dU, 1.0, mu_u, Lu)
-            if not good:
-                _zero_policy_rows(Q, Gt, V[b, t], v[b, t])
-                continue
-            _inv_rows(Lu, Lui)
-            _forward_rows(Lui, Ru, 0, cols_u, Yu)
-            _backward_rows(Lui, Yu, Gu, -1.0)
-            for i in range(dV):
-                for j in range(dX + 1):
-                    Tv[i, j] = Yv[i, cols_u[j]]
-                for p in range(dU):
-                    w = Yv[i, dX + p]
-                    for j in range(dX + 1):
-                        Tv[i, j] += w * Gu[p, j]
-            _backward_rows(Lvi, Tv, Gv, 1.0)
-            for j in range(dX + 1):
-                for i in range(dU):
-                    Gt[i, j] = Gu[i, j]
+            if good:
+                _inv_rows(Lu, Lui)
+                _forward_rows(Lui, Ru, 0, cols_u, Yu)
+                _backward_rows(Lui, Yu, Gu, -1.0)
                 for i in range(dV):
-                    Gt[dU + i, j] = Gv[i, j]
-            if regularised:
-                _policy_value_rows(Q, dX, Gt, V[b, t], v[b, t], N)
+                    for j in range(dX + 1):
+                        Tv[i, j] = Yv[i, cols_u[j]]
+                    for p in range(dU):
+                        w = Yv[i, dX + p]
+                        for j in range(dX + 1):
+                            Tv[i, j] += w * Gu[p, j]
+                _backward_rows(Lvi, Tv, Gv, 1.0)
+                for j in range(dX + 1):
+                    for i in range(dU):
+                        G[i, j] = Gu[i, j]
+                    for i in range(dV):
+                        G[dU + i, j] = Gv[i, j]
+                if regularised:
+                    _policy_value_rows(Q, dX, G, V, v, N)
+                else:
+                    _value_init_rows(Q, V, v)
+                    _value_add_rows(Yv, dX + dU, 1.0, V, v)
+                    _value_add_rows(Yu, dX, -1.0, V, v)
+                    _mirror_rows(V)
             else:
-                _value_init_rows(Q, V[b, t], v[b, t])
-                _value_add_rows(Yv, dX + dU, 1.0, V[b, t], v[b, t])
-                _value_add_rows(Yu, dX, -1.0, V[b, t], v[b, t])
-                _mirror_rows(V[b, t])
+                _zero_policy_rows(Q, G, V, v)
+            _store_rows(V, v, G, b, t, Vout, vout, Gout)
+
 
 # --- Dispatch ----------------------------------------------------------------------------------
 
@@ -821,15 +896,14 @@ class GamePass(tuple):
 def _prepare(Fm, fv, Cm, cv, Vxx_T, Vx_T):
     """Layout, input arrays and value arrays (terminal value filled) for either family."""
     B, T, dX, n = Fm.shape
+    inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in (Fm, fv, Cm, cv))
     if use_lanes(B, dX):
         groups, W = _layout(B)
-        inputs = tuple(_to_lanes(a, groups, W) for a in (Fm, fv, Cm, cv))
         V = np.empty((groups, T + 1, dX, dX, W))
         v = np.empty((groups, T + 1, dX, W))
         V[:, T] = _to_lanes(Vxx_T, groups, W)
         v[:, T] = _to_lanes(Vx_T, groups, W)
         return (groups, W), inputs, V, v
-    inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in (Fm, fv, Cm, cv))
     V = np.empty((B, T + 1, dX, dX))
     v = np.empty((B, T + 1, dX))
     V[:, T] = Vxx_T

@@ -61,7 +61,8 @@ def test_lqr_compiled_matches_numpy(B, dX, dU, reg):
 
 
 @pytest.mark.parametrize("B, dX, dU, dV", [(1, 3, 2, 1), (6, 4, 2, 3), (8, 6, 4, 4),
-                                           (35, 3, 1, 2), (2, 14, 3, 3), (10, 20, 2, 2)])
+                                           (35, 3, 1, 2), (9, 13, 2, 2), (2, 14, 3, 3),
+                                           (10, 20, 2, 2)])
 @pytest.mark.parametrize("mu", [0.0, 0.2])
 def test_game_compiled_matches_numpy(B, dX, dU, dV, mu):
     rng = np.random.default_rng(B * 100 + dX + 7)

@@ -5,7 +5,8 @@
 
 A run directory holds:
 
-- `config.json`: the resolved config (after `--seed` and `--set`), reloaded by `--resume`;
+- `config.json`: the resolved config (after `--seed` and `--set`), reloaded by `--resume` (which
+  refuses `--seed`/`--set` values that would change it);
 - `tb/`: TensorBoard event files (`tensorboard --logdir DIR`);
 - `checkpoint.pt`: the full state after the last finished iteration (weights-only, atomic);
 - `results.json`: per-iteration and final metrics (keys in `docs/results.md`);
@@ -60,8 +61,24 @@ def _newest_run(root: Path, name: str) -> Path | None:
     return runs[-1] if runs else None
 
 
-def prepare_run_dir(config, logdir: str | None, resume: bool) -> tuple[object, Path, bool]:
-    """Create (or reopen, with `resume`) the run directory; returns (config, run_dir, resuming)."""
+def _differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted paths at which two nested dicts differ."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [] if a == b else [prefix.rstrip(".")]
+    out = []
+    for key in sorted(set(a) | set(b)):
+        out += _differences(a.get(key), b.get(key), f"{prefix}{key}.")
+    return out
+
+
+def prepare_run_dir(config, logdir: str | None, resume: bool,
+                    changed: bool = False) -> tuple[object, Path, bool]:
+    """Create (or reopen, with `resume`) the run directory; returns (config, run_dir, resuming).
+
+    A resumed run takes its saved config. With ``changed`` (the command gave --seed or --set),
+    a config that differs from the saved one in anything but ``workers`` is an error rather
+    than silently ignored.
+    """
     from gps_idg import checkpoint
 
     if resume:
@@ -69,6 +86,12 @@ def prepare_run_dir(config, logdir: str | None, resume: bool) -> tuple[object, P
         if run_dir is None or not (run_dir / "config.json").is_file():
             raise ConfigError("--resume", f"no run to resume (looked in {logdir or 'runs/'})")
         saved = json.loads((run_dir / "config.json").read_text())
+        if changed:
+            diff = [d for d in _differences(saved, to_dict(config)) if d != "workers"]
+            if diff:
+                raise ConfigError("--resume", f"--seed/--set change the saved config of {run_dir} "
+                                  f"at {', '.join(diff)}; a resumed run keeps its config (start a "
+                                  "new run to change it)")
         config = from_dict(type(config), saved)
         return config, run_dir, True
     if logdir:
@@ -87,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         config = resolve_config(args.experiment, args.seed, args.overrides, args.workers)
-        config, run_dir, resuming = prepare_run_dir(config, args.logdir, args.resume)
+        config, run_dir, resuming = prepare_run_dir(
+            config, args.logdir, args.resume, changed=bool(args.overrides) or args.seed is not None)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from gps_idg import run
-from gps_idg.algorithms.robustness import closed_loop_hinf_sq, critical_gamma, gamma_star, pooled
+from gps_idg.algorithms.robustness import (
+    bisect_gamma_star,
+    closed_loop_hinf_sq,
+    critical_gamma,
+    gamma_star,
+    pooled,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,6 +62,58 @@ def test_pooling_adversaries_gives_the_upper_envelope():
             options = [done[h]["policy_cost"][m] - g * done[h]["effort"][m] for h in gammas]
             assert best[g]["objective"][m] == pytest.approx(max(options))
             assert best[g]["objective"][m] >= done[g]["objective"][m]
+
+
+def fake_result(g, cost, effort):
+    """A _run_gamma-shaped result on 4 conditions: success where the policy cost stays < 50."""
+    cost, effort = np.asarray(cost, float), np.asarray(effort, float)
+    return {"gamma": g, "policy_cost": cost.tolist(), "effort": effort.tolist(),
+            "objective": (cost - g * effort).tolist(), "success": (cost < 50).tolist(),
+            "final_distance": (cost / 100).tolist(), "best_iteration": [1] * 4, "history": []}
+
+
+def test_bisection_is_judged_under_the_final_pool():
+    """Bisection between the largest failing sweep gamma (1) and gamma* (100) finds, at
+    gamma = 10, an adversary strong enough to break gamma = 100 too once pooled. The early
+    decisions are then out of date; both values are judged again under the final pool."""
+    weak = fake_result(100.0, [0.0] * 4, [0.0] * 4)  # no attack
+    done = {1.0: fake_result(1.0, [90.0] * 4, [5.0] * 4),  # strong but expensive: fails at 1
+            100.0: weak}
+    calls = []
+
+    def run_gamma(g):
+        calls.append(g)
+        if g == 10.0:  # cheap and strong: pooled, it also wins at gamma = 100
+            return fake_result(g, [80.0] * 4, [0.01] * 4)
+        return fake_result(g, [0.0] * 4, [0.0] * 4)
+
+    # Without pooling the bisection's new adversary only counts at its own gamma: 10 fails,
+    # sqrt(10 * 100) passes.
+    star, refined = bisect_gamma_star(dict(done), [1.0, 100.0], run_gamma, 2, 3, pool=False)
+    assert calls == [10.0, pytest.approx(10**1.5)]
+    assert star == 100.0 and refined == pytest.approx(10**1.5)
+    calls.clear()
+    star, refined = bisect_gamma_star(done, [1.0, 100.0], run_gamma, 2, 3, pool=True)
+    assert calls[0] == 10.0
+    view = pooled(done)
+    assert not any(view[g]["success"][0] for g in done), "the gamma = 10 attack wins everywhere"
+    assert star is None and refined is None
+    # A monotone case: the bisection refines gamma* and never runs a gamma twice.
+    done = {1.0: fake_result(1.0, [90.0] * 4, [50.0] * 4), 100.0: weak}
+    calls.clear()
+
+    def run_mild(g):
+        calls.append(g)
+        # below gamma = 5 the search finds a breaking attack, above it a mild one
+        return fake_result(g, [60.0] * 4, [4.0] * 4) if g < 5 else fake_result(g, [40.0] * 4, [0.5] * 4)
+
+    star, refined = bisect_gamma_star(done, [1.0, 100.0], run_mild, 3, 3, pool=True)
+    assert star == 100.0 and refined is not None and 3.0 < refined <= 10.0
+    assert len(calls) == len(set(calls)) == 3
+    ok = {g: sum(pooled(done)[g]["success"]) >= 3 for g in done}
+    assert all(ok[g] for g in done if g >= refined)
+    assert not ok[max(g for g in done if g < refined)]
+    assert bisect_gamma_star(done, [1.0, 100.0], run_mild, 0, 3, pool=True) == (100.0, 100.0)
 
 
 @pytest.fixture(scope="module")

@@ -119,6 +119,25 @@ def test_resume_after_kill_gives_the_same_results(small_run, tmp_path, monkeypat
     assert (out / "results.json").read_text() == (small_run / "results.json").read_text()
 
 
+def test_resume_refuses_a_changed_config(small_run, tmp_path, capsys):
+    """--set or --seed that would change a resumed run's saved config stop it with one line;
+    the same values as saved, or only --workers, are fine."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(small_run, copy)
+    assert _run([str(ROOT / "experiments/peg_mdgps"), "--logdir", str(copy), "--resume",
+                 "--set", "gps.kl_step=2.0"]) == 2
+    err = capsys.readouterr().err
+    assert "--resume" in err and "gps.kl_step" in err
+    assert _run([str(ROOT / "experiments/peg_mdgps"), "--logdir", str(copy), "--resume",
+                 "--seed", "4"]) == 2
+    assert "seed" in capsys.readouterr().err
+    saved = json.loads((copy / "config.json").read_text())
+    assert _run([str(ROOT / "experiments/peg_mdgps"), "--logdir", str(copy), "--resume",
+                 "--workers", "1", "--seed", str(saved["seed"]), *SMALL]) == 0
+
+
 def test_existing_run_directory_is_not_overwritten(small_run, capsys):
     assert _run([str(ROOT / "experiments/peg_mdgps"), "--logdir", str(small_run)]) == 2
     assert "--logdir" in capsys.readouterr().err

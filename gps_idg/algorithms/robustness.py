@@ -24,7 +24,7 @@ import io
 import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -38,6 +38,7 @@ __all__ = [
     "RobustnessConfig",
     "run_sweep",
     "gamma_star",
+    "bisect_gamma_star",
     "accepted",
     "critical_gamma",
     "closed_loop_hinf_sq",
@@ -89,6 +90,46 @@ def gamma_star(gammas: Sequence[float], ok: Sequence[bool]) -> float | None:
             break
         star = float(gi)
     return star
+
+
+def bisect_gamma_star(
+    done: dict[float, dict],
+    gammas: Sequence[float],
+    run_gamma: Callable[[float], dict],
+    steps: int,
+    min_success: int,
+    pool: bool,
+) -> tuple[float | None, float | None]:
+    """(gamma*, refined gamma*) of a sweep, refined by ``steps`` geometric bisection steps.
+
+    ``done`` maps each gamma to its result (as ``_run_gamma`` returns it); the bisection runs
+    ``run_gamma`` at sqrt(lo * hi) between the largest failing sweep gamma and gamma*, and adds
+    those results to ``done``. With ``pool`` every decision uses the pooled view (``pooled``),
+    which grows with each new adversary: a point accepted early can fail once a stronger
+    adversary is found. So both values are judged again at the end, under the final pool:
+    gamma* over the sweep gammas, the refined value over every gamma evaluated. Without
+    bisection (``steps`` 0, no failing sweep gamma, or no gamma* at all) both are gamma*.
+    """
+    def star_of(gs: Sequence[float]) -> float | None:
+        view = pooled(done) if pool else done
+        gs = sorted(gs)
+        return gamma_star(gs, [accepted(view[g]["success"], min_success) for g in gs])
+
+    star = star_of(gammas)
+    failing = [g for g in gammas if star is not None and g < star]
+    if not steps or not failing:
+        return star, star
+    lo, hi = max(failing), star
+    for _ in range(steps):
+        mid = float(np.sqrt(lo * hi))
+        if mid not in done:
+            done[mid] = run_gamma(mid)
+        view = pooled(done) if pool else done
+        if accepted(view[mid]["success"], min_success):
+            hi = mid
+        else:
+            lo = mid
+    return star_of(gammas), star_of(list(done))
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,23 +385,13 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     def view() -> dict[float, dict]:
         return pooled(done) if rob.pool_adversaries else done
 
-    rows = [_row(view()[g], rob.min_success) for g in gammas]
-    star = gamma_star([r["gamma"] for r in rows], [r["accepted"] for r in rows])
-    refined = star
-    if rob.bisection_steps and star is not None:
-        failing = [r["gamma"] for r in rows if r["gamma"] < star]
-        lo, hi = (max(failing) if failing else None), star
-        for _ in range(rob.bisection_steps if lo is not None else 0):
-            mid = float(np.sqrt(lo * hi))
-            if mid not in done:
-                done[mid] = _map(_run_gamma, [{**base, "gamma": mid}], 1, False, "")[0]
-            r = view()[mid]
-            if accepted(r["success"], rob.min_success):
-                hi = mid
-            else:
-                lo = mid
-        refined = hi
+    n_done = len(done)
+    star, refined = bisect_gamma_star(
+        done, gammas, lambda g: _map(_run_gamma, [{**base, "gamma": g}], 1, False, "")[0],
+        rob.bisection_steps, rob.min_success, rob.pool_adversaries)
+    if len(done) > n_done:
         checkpoint.save(partial, {"results": list(done.values())})
+    rows = [_row(view()[g], rob.min_success) for g in gammas]
     timings["robustness"] = time.perf_counter() - tic
 
     _write_csv(run_dir / "robustness.csv", rows)

@@ -62,6 +62,16 @@ _INLINE = dict(cache=True, fastmath=_FM, inline="always")
 
 
 @njit(**_INLINE)
+def _columns(k, last):
+    """Column indices [0, 1, ..., k-1, last]: the first k columns and one more (the constant)."""
+    cols = np.empty(k + 1, dtype=np.int64)
+    for j in range(k):
+        cols[j] = j
+    cols[k] = last
+    return cols
+
+
+@njit(**_INLINE)
 def _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c):
     """Step t of the problems bs [W] into the lane buffers F [dX, n, W], f, C (lower triangle),
     c; the lane index innermost, so the writes are contiguous."""
@@ -366,10 +376,7 @@ def _lqr_lanes(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok):
     Y = np.empty((dU, dX + 1, W))
     N = np.empty((dU, dX + 1, W))
     s = np.empty(W)
-    cols = np.empty(dX + 1, dtype=np.int64)  # x and constant columns of the augmented Q
-    for j in range(dX):
-        cols[j] = j
-    cols[dX] = n
+    cols = _columns(dX, n)  # x and constant columns of the augmented Q
     for g in range(groups):
         for lane in range(W):
             bs[lane] = min(g * W + lane, B - 1)
@@ -430,14 +437,8 @@ def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
     N = np.empty((dU + dV, dX + 1, W))
     ok = np.empty(W, dtype=np.bool_)
     s = np.empty(W)
-    cols_v = np.empty(dX + dU + 1, dtype=np.int64)  # x, u and constant columns of Q
-    for j in range(dX + dU):
-        cols_v[j] = j
-    cols_v[dX + dU] = n
-    cols_u = np.empty(dX + 1, dtype=np.int64)  # x and constant columns of Ru and Yv
-    for j in range(dX):
-        cols_u[j] = j
-    cols_u[dX] = dX + dU
+    cols_v = _columns(dX + dU, n)  # x, u and constant columns of Q
+    cols_u = _columns(dX, dX + dU)  # x and constant columns of Ru and Yv
     regularised = mu_u != 0.0 or mu_v != 0.0
     for g in range(groups):
         for lane in range(W):
@@ -743,10 +744,7 @@ def _lqr_rows(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     Y = np.empty((dU, dX + 1))
     G = np.empty((dU, dX + 1))
     N = np.empty((dU, dX + 1))
-    cols = np.empty(dX + 1, dtype=np.int64)
-    for j in range(dX):
-        cols[j] = j
-    cols[dX] = n
+    cols = _columns(dX, n)  # x and constant columns of the augmented Q
     for b in range(B):
         _load_rows(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
@@ -796,14 +794,8 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, blas)
     Tv = np.empty((dV, dX + 1))
     G = np.empty((dU + dV, dX + 1))
     N = np.empty((dU + dV, dX + 1))
-    cols_v = np.empty(dX + dU + 1, dtype=np.int64)  # x, u and constant columns of Q
-    for j in range(dX + dU):
-        cols_v[j] = j
-    cols_v[dX + dU] = n
-    cols_u = np.empty(dX + 1, dtype=np.int64)  # x and constant columns of Ru and Yv
-    for j in range(dX):
-        cols_u[j] = j
-    cols_u[dX] = dX + dU
+    cols_v = _columns(dX + dU, n)  # x, u and constant columns of Q
+    cols_u = _columns(dX, dX + dU)  # x and constant columns of Ru and Yv
     regularised = mu_u != 0.0 or mu_v != 0.0
     for b in range(B):
         _load_rows(Vout, vout, b, T, V, v)

@@ -92,6 +92,11 @@ def gamma_star(gammas: Sequence[float], ok: Sequence[bool]) -> float | None:
     return star
 
 
+def judged(done: dict[float, dict], pool: bool) -> dict[float, dict]:
+    """The results each gamma is judged by: the pooled view (``pooled``) or its own."""
+    return pooled(done) if pool else done
+
+
 def bisect_gamma_star(
     done: dict[float, dict],
     gammas: Sequence[float],
@@ -111,8 +116,7 @@ def bisect_gamma_star(
     bisection (``steps`` 0, no failing sweep gamma, or no gamma* at all) both are gamma*.
     """
     def star_of(gs: Sequence[float]) -> float | None:
-        view = pooled(done) if pool else done
-        gs = sorted(gs)
+        view = judged(done, pool)
         return gamma_star(gs, [accepted(view[g]["success"], min_success) for g in gs])
 
     star = star_of(gammas)
@@ -124,8 +128,7 @@ def bisect_gamma_star(
         mid = float(np.sqrt(lo * hi))
         if mid not in done:
             done[mid] = run_gamma(mid)
-        view = pooled(done) if pool else done
-        if accepted(view[mid]["success"], min_success):
+        if accepted(judged(done, pool)[mid]["success"], min_success):
             hi = mid
         else:
             lo = mid
@@ -383,7 +386,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     checkpoint.save(partial, {"results": list(done.values())})
 
     def view() -> dict[float, dict]:
-        return pooled(done) if rob.pool_adversaries else done
+        return judged(done, rob.pool_adversaries)
 
     n_done = len(done)
     star, refined = bisect_gamma_star(

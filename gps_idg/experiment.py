@@ -113,13 +113,25 @@ def gps_results(gps: Any) -> dict:
             final["heldout_success"] = last["heldout_success"]
             final["heldout_success_rate"] = float(np.mean(last["heldout_success"])) if last["heldout_success"] else None
             final["heldout_final_distance"] = last["heldout_final_distance"]
+        for part in ("train", "heldout"):
+            noisy = last.get(f"{part}_success_noisy")
+            if noisy:
+                final[f"{part}_success_noisy"] = noisy
+                final[f"{part}_success_rate_noisy"] = float(np.mean(noisy))
         first = [h["iteration"] for h in evaluated if all(h["train_success"])]
         final["first_full_success_iteration"] = first[0] if first else None
+    final["rejected_steps"] = int(sum(int(np.sum(h.get("rejected", []))) for h in history))
     return {"algorithm": gps.config.algorithm, "iterations": history, "final": final}
 
 
-def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool = False, progress: bool = True) -> dict:
-    """Run every stage of `config` into `run_dir`; returns the results dict (also results.json)."""
+def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+                   hparams: dict[str, Any] | None = None) -> dict:
+    """Run every stage of `config` into `run_dir`; returns the results dict (also results.json).
+
+    At the end the run logs its hyperparameters to TensorBoard (`Monitor.hparams`): the
+    experiment name, the seed and `hparams` (the overridden fields, see `gps_idg.run`), beside
+    its final metrics (`hparam_metrics`).
+    """
     from gps_idg.monitor import Monitor
 
     run_dir = Path(run_dir)
@@ -145,16 +157,40 @@ def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool = False
         timings["total"] = time.perf_counter() - start
         checkpoint.atomic_write_json(results_path, results)
         checkpoint.atomic_write_json(run_dir / "timings.json", timings)
+        monitor.hparams({"experiment": config.name, "seed": config.seed, **(hparams or {})},
+                        hparam_metrics(results))
     finally:
         monitor.close()
     return results
+
+
+def hparam_metrics(results: dict) -> dict[str, float | None]:
+    """The final metrics logged beside a run's hyperparameters (tags `hparams/*`), where present."""
+    from gps_idg.study_stats import censored_value
+
+    out: dict[str, float | None] = {}
+    final = results.get("gps", {}).get("final", {})
+    for key in ("train_success_rate", "heldout_success_rate", "train_success_rate_noisy",
+                "heldout_success_rate_noisy", "first_full_success_iteration"):
+        if key in final:
+            out[f"hparams/{key}"] = final[key]
+    if "cost_mean" in final:
+        out["hparams/final_cost_mean"] = final["cost_mean"]
+    rob = results.get("robustness")
+    if rob:
+        star, censored = censored_value(rob, "gamma_star", rob.get("gammas"), none_is_right=True)
+        out["hparams/log10_gamma_star"] = None if star is None else float(np.log10(star))
+        out["hparams/gamma_star_censored"] = {"none": 0, "left": -1, "right": 1}.get(censored)
+        out["hparams/nominal_cost"] = rob.get("nominal_cost")
+    return out
 
 
 def summarise(results: dict) -> dict:
     """A few headline numbers of a run."""
     out: dict[str, Any] = {}
     final = results.get("gps", {}).get("final", {})
-    for key in ("train_success_rate", "heldout_success_rate", "first_full_success_iteration"):
+    for key in ("train_success_rate", "heldout_success_rate", "train_success_rate_noisy",
+                "heldout_success_rate_noisy", "first_full_success_iteration", "rejected_steps"):
         if key in final:
             out[f"gps_{key}"] = final[key]
     if results.get("trajopt", {}).get("summary"):
@@ -162,5 +198,6 @@ def summarise(results: dict) -> dict:
     rob = results.get("robustness")
     if rob:
         out["gamma_star"] = rob.get("gamma_star")
+        out["gamma_star_censored"] = rob.get("gamma_star_censored")
         out["robustness_margin"] = rob.get("robustness_margin")
     return out

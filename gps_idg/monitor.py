@@ -41,6 +41,13 @@ TAGS: dict[str, str] = {
     "dynamics/em_iterations": "mean EM iterations of the GMM fit over conditions",
     "dynamics/log_likelihood": "mean per-point log-likelihood lower bound of the GMM fit",
     "dynamics/prediction_error": "one-step mean squared prediction error of the fitted dynamics on this iteration's samples, before they were used for fitting",
+    # Guarded step.
+    "guard/rejected": "number of conditions whose step was rejected this iteration (diverged samples)",
+    "guard/rejected_condition_{m}": "1 if condition m's step was rejected this iteration, else 0",
+    "guard/clipped_share": "share of (sample, step) pairs whose command lay outside the actuator range (mean over conditions)",
+    "eval/local_success_rate": "fraction of training conditions where the noiseless local controller succeeds (mdgps: the network's teachers)",
+    "eval/train_success_rate_noisy": "success rate of the evaluated controller over the noisy evaluation rollouts, training conditions",
+    "eval/heldout_success_rate_noisy": "success rate of the network policy over the noisy evaluation rollouts, held-out conditions",
     # S-step.
     "losses/policy": "final precision-weighted regression loss of the S-step",
     "losses/policy_initial": "regression loss at the start of the S-step",
@@ -54,7 +61,8 @@ TAGS: dict[str, str] = {
     # Robustness sweep (x-axis: index of gamma in the sweep, sorted increasing).
     "robustness/adversary_objective": "adversary's optimal objective sum_t c - gamma g (mean over conditions)",
     "robustness/policy_cost": "policy task cost under attack (mean over conditions)",
-    "robustness/success_rate": "policy success rate under attack",
+    "robustness/success_rate": "policy success rate under attack, over the noiseless and the noisy evaluation rollouts",
+    "robustness/cost_ratio": "policy cost under attack over the nominal cost, both above the cost's floor (the tradeoff curve)",
     "robustness/final_distance": "policy final distance (m) under attack",
     "robustness/effort": "adversary's effort sum_t g(v_t) (mean over conditions)",
     "robustness/log10_gamma": "log10 of the gamma at this sweep index",
@@ -72,6 +80,17 @@ TAGS: dict[str, str] = {
     "trajopt/attack_final_distance_idg_goal_{m}": "final distance (m) of this gamma's iDG controller under its trained adversary, goal m",
     "trajopt/attack_cost_ilqg_goal_{m}": "task cost (pose + control) of the iLQG controller under this gamma's adversary, goal m",
     "trajopt/attack_cost_idg_goal_{m}": "task cost of this gamma's iDG controller under its adversary, goal m",
+    # Final metrics of a run beside its hyperparameters (`Monitor.hparams`, one value at step 0,
+    # written at the end of every run; TensorBoard's HPARAMS tab groups runs by them).
+    "hparams/train_success_rate": "final training success rate of the network policy (gps.final)",
+    "hparams/heldout_success_rate": "final held-out success rate (gps.final)",
+    "hparams/train_success_rate_noisy": "final training success rate over the noisy rollouts (gps.final)",
+    "hparams/heldout_success_rate_noisy": "final held-out success rate over the noisy rollouts (gps.final)",
+    "hparams/first_full_success_iteration": "first iteration at which every training condition succeeded (NaN: never)",
+    "hparams/final_cost_mean": "mean sample cost of the last evaluated GPS iteration (gps.final.cost_mean)",
+    "hparams/log10_gamma_star": "log10 of gamma* (of its bound when censored; NaN when there is none)",
+    "hparams/gamma_star_censored": "how gamma* is known: 0 measured, -1 at most its value (every gamma passed), 1 above it (the largest gamma failed)",
+    "hparams/nominal_cost": "policy cost without disturbance (robustness.nominal_cost)",
 }
 
 
@@ -93,6 +112,15 @@ def markdown_table() -> str:
     rows = ["| tag | meaning |", "|---|---|"]
     rows += [f"| `{tag}` | {meaning} |" for tag, meaning in TAGS.items()]
     return "\n".join(rows)
+
+
+def _hparam_value(value: Any) -> Any:
+    """A value TensorBoard's hparams accept: bool, int, float or str (anything else as text)."""
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
 
 
 class Monitor:
@@ -117,6 +145,29 @@ class Monitor:
             if not tag_is_documented(tag):
                 raise KeyError(f"undocumented TensorBoard tag {tag!r}: add it to gps_idg.monitor.TAGS")
             self._writer.add_scalar(tag, float(value), step)
+
+    def hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, Any]) -> None:
+        """Log a run's hyperparameters beside its final metrics (TensorBoard's HPARAMS tab).
+
+        Written into this writer's own event file (not a sub-run, as `SummaryWriter.add_hparams`
+        does), so each run directory is one session named by its path. `hparams` values that are
+        not numbers, strings or booleans are written as text (tuples, None); `metrics` are
+        documented scalar tags (`TAGS`), written at step 0 (None as NaN).
+        """
+        if self._writer is None:
+            return
+        from torch.utils.tensorboard.summary import hparams as hparams_summary
+
+        for tag in metrics:
+            if not tag_is_documented(tag):
+                raise KeyError(f"undocumented TensorBoard tag {tag!r}: add it to gps_idg.monitor.TAGS")
+        values = {k: _hparam_value(v) for k, v in hparams.items()}
+        scalars = {tag: float("nan") if v is None else float(v) for tag, v in metrics.items()}
+        writer = self._writer._get_file_writer()
+        for summary in hparams_summary(values, scalars):
+            writer.add_summary(summary)
+        for tag, value in scalars.items():
+            self._writer.add_scalar(tag, value, 0)
 
     def text(self, tag: str, text: str, step: int = 0) -> None:
         if self._writer is not None:

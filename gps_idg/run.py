@@ -10,7 +10,9 @@ A run directory holds:
 - `tb/`: TensorBoard event files (`tensorboard --logdir DIR`);
 - `checkpoint.pt`: the full state after the last finished iteration (weights-only, atomic);
 - `results.json`: per-iteration and final metrics (keys in `docs/results.md`);
-- stage outputs such as `robustness.csv` and `robustness.png`.
+- stage outputs such as `robustness.csv` and `robustness.png`;
+- `overrides.json`: the dotted keys that `--set` overrode (kept across `--resume`), logged with
+  their values, the experiment name and the seed as the run's TensorBoard hyperparameters.
 
 An invalid config or override stops before any work with one line naming the field and the
 problem, and exit code 2.
@@ -27,7 +29,7 @@ from pathlib import Path
 
 from gps_idg.config import ConfigError, apply_overrides, from_dict, load_experiment, to_dict
 
-__all__ = ["main", "resolve_config", "prepare_run_dir"]
+__all__ = ["main", "resolve_config", "prepare_run_dir", "record_overrides", "hparams_of"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -106,6 +108,30 @@ def prepare_run_dir(config, logdir: str | None, resume: bool,
     return config, run_dir, False
 
 
+def record_overrides(run_dir: Path, overrides: list[str]) -> list[str]:
+    """The dotted keys overridden in this run: those of `overrides` (``key=value``) and those
+    saved in the run directory's `overrides.json` by an earlier start (a resumed run)."""
+    from gps_idg import checkpoint
+
+    path = Path(run_dir) / "overrides.json"
+    saved = json.loads(path.read_text())["keys"] if path.is_file() else []
+    keys = sorted(set(saved) | {item.split("=", 1)[0].strip() for item in overrides})
+    if keys != saved or not path.is_file():
+        checkpoint.atomic_write_json(path, {"keys": keys})
+    return keys
+
+
+def hparams_of(config, keys: list[str]) -> dict:
+    """The values of the dotted `keys` in `config` (the run's overridden hyperparameters)."""
+    out = {}
+    for key in keys:
+        node = config
+        for part in key.split("."):
+            node = getattr(node, part, None)
+        out[key] = node
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -119,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     from gps_idg.experiment import run_experiment
 
     print(f"run directory: {run_dir}" + (" (resuming)" if resuming else ""), flush=True)
-    results = run_experiment(config, run_dir, resume=resuming, progress=not args.quiet)
+    keys = record_overrides(run_dir, args.overrides)
+    results = run_experiment(config, run_dir, resume=resuming, progress=not args.quiet,
+                             hparams=hparams_of(config, keys))
     summary = results.get("summary", {})
     if summary:
         print(json.dumps(summary, indent=2, sort_keys=True))

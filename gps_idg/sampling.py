@@ -5,7 +5,8 @@ Shapes lead with [M conditions, N samples, T steps, ...]:
 | array | shape | meaning |
 |---|---|---|
 | X | [M, N, T, dX] | states x_0 .. x_{T-1} (x_t is the state the action u_t is taken in) |
-| U | [M, N, T, dU] | actions |
+| U | [M, N, T, dU] | applied actions: the commands clamped to the actuators' range (`env.action_bounds`) |
+| clipped | [M, N, T] | whether any entry of the command u_t lay outside that range |
 | V | [M, N, T, dV] | disturbances (zeros without an adversary) |
 | X_final | [M, N, dX] | x_T, the state after the last action |
 | noise | [M, N, T, dU] | the standard-normal (smoothed) noise fed to the controller |
@@ -74,7 +75,8 @@ class Samples:
     X: np.ndarray
     """States x_0 .. x_{T-1} [M, N, T, dX]."""
     U: np.ndarray
-    """Actions [M, N, T, dU]."""
+    """Applied actions [M, N, T, dU]: the controller's commands clamped to the actuator range,
+    as the physics applies them (costs and dynamics fits see what the robot received)."""
     V: np.ndarray
     """Disturbances [M, N, T, dV] (zeros without an adversary)."""
     X_final: np.ndarray
@@ -83,6 +85,8 @@ class Samples:
     """Control noise used [M, N, T, dU]."""
     v_noise: np.ndarray
     """Disturbance noise used [M, N, T, dV] (zeros without an adversary)."""
+    clipped: np.ndarray | None = None
+    """[M, N, T] bool: the command u_t had an entry outside the actuator range (None: unknown)."""
 
     @property
     def X_all(self) -> np.ndarray:
@@ -148,8 +152,9 @@ def sample(
 ) -> Samples:
     """Roll out N samples of a controller in each of M conditions.
 
-    u_t = policy(t, x_t, noise_t); v_t = adversary(t, x_t, v_noise_t) (zero without one);
-    x_{t+1} = env_m.step_state(x_t, u_t, v_t).
+    u_t = clamp(policy(t, x_t, noise_t)) to the actuator range; v_t = adversary(t, x_t,
+    v_noise_t) (zero without one); x_{t+1} = env_m.step_state(x_t, u_t, v_t). ``Samples.U`` holds
+    the clamped (applied) actions and ``Samples.clipped`` marks the steps whose command was clamped.
 
     Args:
         envs: one environment per condition (M), each with ``step_state``, ``x0``, ``dX``,
@@ -208,14 +213,18 @@ def _rollout(envs, policy, adversary, N, T, x0, eps_u, eps_v) -> Samples:
     lg_v = isinstance(adversary, LinearGaussianPolicy)
     zeros_u, zeros_v = np.zeros((M, N, dU)), np.zeros((M, N, dV))
 
+    low, high = _bounds(envs[0], dU)
     X = np.empty((M, N, T, dX))
     U = np.empty((M, N, T, dU))
+    clipped = np.zeros((M, N, T), dtype=bool)
     V = np.zeros((M, N, T, dV))
     x = np.broadcast_to(x0[:, None, :], (M, N, dX)).copy()
     for t in range(T):
         X[:, :, t] = x
         nu = eps_u[:, :, t] if eps_u is not None else (None if lg_u else zeros_u)
-        u = np.asarray(act(t, x, nu), dtype=np.float64)
+        command = np.asarray(act(t, x, nu), dtype=np.float64)
+        u = np.clip(command, low, high)
+        clipped[:, :, t] = np.any(u != command, axis=-1)
         U[:, :, t] = u
         if adv is None:
             for m, env in enumerate(envs):
@@ -235,4 +244,13 @@ def _rollout(envs, policy, adversary, N, T, x0, eps_u, eps_v) -> Samples:
         X_final=x,
         noise=np.zeros((M, N, T, dU)) if eps_u is None else eps_u,
         v_noise=np.zeros((M, N, T, dV)) if eps_v is None else eps_v,
+        clipped=clipped,
     )
+
+
+def _bounds(env, dU: int) -> tuple[np.ndarray, np.ndarray]:
+    """The actuator range of an environment (unbounded for one that declares none)."""
+    bounds = getattr(env, "action_bounds", None)
+    if bounds is None:
+        return np.full(dU, -np.inf), np.full(dU, np.inf)
+    return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64)

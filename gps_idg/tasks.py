@@ -167,6 +167,10 @@ class AppliedControlCost(costs.CostTerm):
                                      out.luu * w[..., :, None] * w[..., None, :], out.lux * w[..., :, None],
                                      out.dV)
 
+    def minimum(self) -> float:
+        """The wrapped term's minimum (a control term's minimum, at u = 0, lies inside the bounds)."""
+        return self.term.minimum()
+
 
 def _navigation_cost(cfg: NavigationCostConfig, env: Any) -> costs.TrajectoryCost:
     goal = np.asarray(env.goal, dtype=float)

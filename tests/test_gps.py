@@ -193,7 +193,7 @@ def test_on_and_off_policy_sampling(on_policy, monkeypatch):
 
     monkeypatch.setattr(sampling, "sample", spy)
     cfg = GPSConfig(algorithm="mdgps", iterations=3, num_samples=4, sstep=SStepConfig(iterations=300),
-                    sample_on_policy=on_policy)
+                    sample_on_policy=on_policy, eval_noisy_rollouts=0)  # only training rollouts
     gps = GPS(cfg, TaskConfig(T=30), seed=0)
     records = [gps.iteration() for _ in range(3)]
     assert seen == ([True, False, False] if on_policy else [True, True, True])

@@ -41,7 +41,8 @@ CONFIG = ExperimentConfig(
     name="youbot_mdgps_idg",
     task=TASK,
     gps=GPS,
-    robustness=RobustnessConfig(gammas=GAMMAS, adversary=ADVERSARY, min_success=4),
+    robustness=RobustnessConfig(gammas=GAMMAS, adversary=ADVERSARY, acceptance="absolute",
+                                min_success=4),
     seed=0,
     workers=2,
 )

@@ -12,7 +12,9 @@ Adversary settings, and why (docs/youbot_gps.md):
 - kl_step 0.1 (the peg's 1.0 makes the adversary overshoot), and an initial standard deviation
   of 1 N m: a brittleness test should search hard (with 0.3 N m the adversary finds the
   policy's weak spots only at smaller gammas, and gamma* comes out 0.8 instead of 1.5);
-- acceptance: the policy reaches its goal (final distance < 0.1 m) on all 4 training goals.
+- acceptance: the policy reaches its goal (final distance < 0.1 m) on all 4 training goals
+  (the absolute rule, as the results in docs/youbot_gps.md were measured; with the evaluation
+  rollouts every rollout of every goal must reach it).
 The gammas bracket the transition: at 30 the policy is unaffected, at 0.1 it fails.
 """
 
@@ -37,7 +39,8 @@ CONFIG = ExperimentConfig(
     name="youbot_robust",
     task=TASK,
     gps=GPS,
-    robustness=RobustnessConfig(gammas=GAMMAS, adversary=ADVERSARY, min_success=4),
+    robustness=RobustnessConfig(gammas=GAMMAS, adversary=ADVERSARY, acceptance="absolute",
+                                min_success=4),
     seed=0,
     workers=2,
 )

@@ -206,6 +206,18 @@ class CostTerm(abc.ABC):
     ) -> CostDerivatives:
         """Cost and derivatives of x [..., T, dX], u [..., T, dU], v [..., T, dV] or None."""
 
+    def minimum(self) -> float:
+        """The infimum of the stage cost over all (x, u), the same at every step: the floor of a
+        cost ratio (docs/robustness.md). Terms that are not bounded below raise."""
+        raise NotImplementedError(f"{type(self).__name__} has no known lower bound")
+
+
+def _nonnegative_weights(w: np.ndarray | float, name: str, value: float) -> float:
+    """``value`` (a term's minimum), after checking that its weights ``w`` are >= 0."""
+    if np.any(np.asarray(w, dtype=float) < 0):
+        raise ValueError(f"no lower bound with negative weights {name} = {w}")
+    return value
+
 
 def _control_block(u: np.ndarray, v: np.ndarray | None, on: str) -> tuple[np.ndarray, slice]:
     """The action block a control term acts on and its slice in w = [u; v]."""
@@ -252,6 +264,10 @@ class TorqueCost(CostTerm):
         out.luu[..., :dU, :dU] = np.diag(wu)
         return out
 
+    def minimum(self) -> float:
+        """0 at u = 0 (weights >= 0)."""
+        return _nonnegative_weights(self.wu, "wu", 0.0)
+
 
 @dataclasses.dataclass(frozen=True)
 class CoshControlCost(CostTerm):
@@ -278,6 +294,10 @@ class CoshControlCost(CostTerm):
         out.lu[..., :dU] = la
         out.luu[..., :dU, :dU] = laa
         return out
+
+    def minimum(self) -> float:
+        """0 at u = 0 (cosh >= 1)."""
+        return 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,6 +367,10 @@ class StateQuadraticCost(CostTerm):
         out.lxx[...] = S.T @ np.diag(wx) @ S
         return out
 
+    def minimum(self) -> float:
+        """0 at the target (weights >= 0)."""
+        return _nonnegative_weights(self.wx, "wx", 0.0)
+
 
 @dataclasses.dataclass(frozen=True)
 class SmoothAbsStateCost(CostTerm):
@@ -372,6 +396,10 @@ class SmoothAbsStateCost(CostTerm):
         out.lxx[...] = S.T @ ldd @ S
         return out
 
+    def minimum(self) -> float:
+        """sqrt(alpha), at the target (weights >= 0)."""
+        return _nonnegative_weights(self.wx, "wx", float(np.sqrt(self.alpha)))
+
 
 @dataclasses.dataclass(frozen=True)
 class _EndEffectorBase(CostTerm):
@@ -395,6 +423,14 @@ class _EndEffectorBase(CostTerm):
     def _weights(self, T: int, P: int) -> np.ndarray:
         wp = np.broadcast_to(np.asarray(self.wp, dtype=float), (P,))
         return ramp_multiplier(self.ramp, T, self.wp_final_multiplier)[:, None] * wp  # [T, P]
+
+    def minimum(self) -> float:
+        """The norm at zero distance, the same at every step whatever the ramp (r = 0):
+        0.5 l1 log(alpha) (``log_l2``) or l1 sqrt(alpha) (``l1_l2``); l1, l2, wp >= 0."""
+        if self.l1 < 0 or self.l2 < 0:
+            raise ValueError(f"no lower bound with l1 = {self.l1}, l2 = {self.l2} (needs >= 0)")
+        at_zero = 0.5 * self.l1 * np.log(self.alpha) if self.norm == "log_l2" else self.l1 * np.sqrt(self.alpha)
+        return _nonnegative_weights(self.wp, "wp", float(at_zero))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -483,6 +519,14 @@ class CostSum:
         """Each weighted term's cost [..., T], by name (for logging)."""
         return {name: weight * term(x, u, v).l for name, term, weight in self.terms}
 
+    def minimum(self) -> float:
+        """Sum of weight * term.minimum() (weights >= 0): a lower bound of the stage cost, exact
+        when every term reaches its minimum at once (zero distance and zero action)."""
+        for name, _, weight in self.terms:
+            if weight < 0:
+                raise ValueError(f"term {name!r} has a negative weight {weight}: no lower bound")
+        return float(sum(weight * term.minimum() for _, term, weight in self.terms))
+
 
 @dataclasses.dataclass(frozen=True)
 class TrajectoryCost:
@@ -512,6 +556,10 @@ class TrajectoryCost:
         xT = xs[..., -1:, :]
         return (self.running(xs[..., :-1, :], us, vs).l.sum(-1)
                 + self.final(xT, np.zeros(xT.shape[:-1] + (0,))).l[..., 0])
+
+    def minimum(self, T: int) -> float:
+        """A lower bound of the total cost of T steps: T running minima plus the final one."""
+        return float(T * self.running.minimum() + self.final.minimum())
 
 
 def quadratic_form(

@@ -26,7 +26,7 @@ This module is pure numpy: arrays in, frozen dataclasses out.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -134,6 +134,9 @@ class StepSizeConfig:
     """Lower bound on step_mult (peg-insertion value)."""
     max_step_mult: float = 3.0
     """Upper bound on step_mult (peg-insertion value)."""
+    rule: Literal["mean", "per_condition"] = "mean"
+    """`mean`: predicted and actual improvements averaged over conditions and one multiplier
+    for all (MDGPS's `_stepadjust`); `per_condition`: each condition from its own improvements."""
 
 
 def kl_epsilon(kl_step: float, step_mult: np.ndarray | float, T: int) -> np.ndarray:

@@ -96,6 +96,74 @@ class GameConfig(DisturbanceConfig):
 
 
 @dataclass(frozen=True)
+class GuardConfig:
+    """The guarded step: a condition whose new samples diverge is rejected (docs/gps.md).
+
+    A C-step can make a controller unstable on the real robot though the fitted model
+    predicted an improvement. Its samples are then rejected: the condition's previous
+    controller (the one that produced its last accepted samples) is restored, its step_mult
+    set to the minimum, and the diverged samples kept out of the dynamics buffer, the cost
+    expansion, the policy prior and the S-step (the last accepted samples stand in for them).
+    """
+
+    enabled: bool = True
+    """Check every iteration after the first; False accepts every step."""
+    max_clipped_share: float = 0.5
+    """Reject when more than this share of the (sample, step) pairs had a command outside the
+    actuator range (a controller fighting its torque limits)."""
+    max_cost_ratio: float = 10.0
+    """Reject when the mean sample cost, measured above the task cost's floor (its lower bound),
+    exceeds this multiple of the last accepted one's (an increase by an order of magnitude);
+    for a cost with no known floor, the increase over max(|last accepted|, 1)."""
+    max_prediction_error_ratio: float = 100.0
+    """Reject when the one-step prediction error of the last fitted dynamics on the new samples
+    exceeds this multiple of its value on the last accepted samples (left out when unknown)."""
+
+    def __post_init__(self) -> None:
+        require(0 < self.max_clipped_share <= 1, "max_clipped_share",
+                f"must lie in (0, 1], got {self.max_clipped_share}")
+        require(self.max_cost_ratio > 1, "max_cost_ratio", f"must be > 1, got {self.max_cost_ratio}")
+        require(self.max_prediction_error_ratio > 1, "max_prediction_error_ratio",
+                f"must be > 1, got {self.max_prediction_error_ratio}")
+
+
+def diverged(samples: sampling.Samples, cost: np.ndarray, prediction_error: np.ndarray,
+             accepted_cost: np.ndarray, accepted_prediction_error: np.ndarray,
+             config: GuardConfig, floor: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
+    """Which conditions' new samples diverged, and why ([M] bool, [M] reasons, "" if accepted).
+
+    Args:
+      samples: the new rollouts [M, N, ...] (with `clipped`, the commands outside the range).
+      cost: their mean total cost [M]; prediction_error: the one-step error [M] of the last
+        fitted dynamics on them (NaN: unknown).
+      accepted_cost, accepted_prediction_error: the same of the last accepted samples.
+      floor: [M] the lower bound of each condition's total cost (NaN or None: unknown).
+    """
+    M = samples.M
+    reasons = [""] * M
+    finite = np.isfinite(samples.X_all).all(axis=(1, 2, 3)) & np.isfinite(samples.U).all(axis=(1, 2, 3))
+    clipped = (np.zeros((M,)) if samples.clipped is None
+               else samples.clipped.reshape(M, -1).mean(axis=1))
+    floor = np.full(M, np.nan) if floor is None else np.asarray(floor, dtype=float)
+    with np.errstate(all="ignore"):
+        cost_limit = np.where(
+            np.isfinite(floor), floor + config.max_cost_ratio * (accepted_cost - floor),
+            accepted_cost + (config.max_cost_ratio - 1.0) * np.maximum(np.abs(accepted_cost), 1.0))
+        error_limit = config.max_prediction_error_ratio * accepted_prediction_error
+    for m in range(M):
+        if not finite[m] or not np.isfinite(cost[m]):
+            reasons[m] = "non-finite states or actions"
+        elif clipped[m] > config.max_clipped_share:
+            reasons[m] = f"commands outside the actuator range on {clipped[m]:.0%} of the steps"
+        elif np.isfinite(cost_limit[m]) and cost[m] > cost_limit[m]:
+            reasons[m] = f"sample cost {cost[m]:.4g} against {accepted_cost[m]:.4g} last accepted"
+        elif np.isfinite(error_limit[m]) and np.isfinite(prediction_error[m]) and prediction_error[m] > error_limit[m]:
+            reasons[m] = (f"dynamics prediction error {prediction_error[m]:.3g} against "
+                          f"{accepted_prediction_error[m]:.3g} last accepted")
+    return np.array([bool(r) for r in reasons]), reasons
+
+
+@dataclass(frozen=True)
 class GPSConfig:
     """Settings of the GPS loop (defaults: the peg-insertion MDGPS experiment)."""
 
@@ -136,6 +204,15 @@ class GPSConfig:
     experiment (the seed paper's 40 components are the dynamics prior's)."""
     evaluate_every: int = 1
     """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
+    eval_noisy_rollouts: int = 4
+    """Noisy rollouts per condition at each evaluation, besides the noiseless one: the policy
+    (or controller) with its own exploration noise, from a generator of its own (evaluation
+    changes no training draw). Their success rate is reported next to the noiseless success."""
+    guard: GuardConfig = GuardConfig()
+    """The guarded step: rejecting a condition whose new samples diverge."""
+    sstep_buffer: int = 1
+    """mdgps: the S-step trains on the samples of the last this many iterations (the current
+    local controllers' actions at their states); 1: this iteration's samples only."""
     sample_on_policy: bool = False
     """mdgps: from the second iteration on, take the rollouts from the network policy with its
     own (closed-form) noise instead of the local controllers (GPS's `sample_on_policy`);
@@ -149,6 +226,9 @@ class GPSConfig:
         require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
         require(self.init_eta > 0, "init_eta", f"must be > 0, got {self.init_eta}")
         require(self.evaluate_every >= 1, "evaluate_every", f"must be >= 1, got {self.evaluate_every}")
+        require(self.sstep_buffer >= 1, "sstep_buffer", f"must be >= 1, got {self.sstep_buffer}")
+        require(self.eval_noisy_rollouts >= 0, "eval_noisy_rollouts",
+                f"must be >= 0, got {self.eval_noisy_rollouts}")
         require(not self.sample_on_policy or self.algorithm != "traj_opt", "sample_on_policy",
                 "needs a network policy (algorithm mdgps or mdgps_idg)")
         lo, hi = self.step.min_step_mult, self.step.max_step_mult
@@ -280,6 +360,8 @@ class _Previous:
     Cm: np.ndarray
     cv: np.ndarray
     cc: np.ndarray
+    stepped: LinearGaussianPolicy | None = None
+    """The controllers that iteration's C-step produced (None until it ran)."""
 
 
 class LocalControllers:
@@ -302,20 +384,40 @@ class LocalControllers:
         self.dynamics: LinearGaussianDynamics | None = None
         self.previous: _Previous | None = None
         self.failed = np.zeros(M, dtype=bool)
+        self.hold = np.zeros(M, dtype=bool)
+        """Conditions whose step rule skips the next iteration (a rejected step: the previous
+        iteration's prediction is not about the controllers that were sampled)."""
 
     @property
     def M(self) -> int:
         return len(self.models)
 
-    def fit_dynamics(self, X_all: np.ndarray, W: np.ndarray) -> dict[str, float]:
-        """Fit each condition's dynamics on its samples; returns the diagnostics to log."""
-        pre_error = np.nan
-        if self.dynamics is not None:  # error of last iteration's model on these new samples
-            from gps_idg.algorithms.dynamics import prediction_error
+    def prediction_errors(self, X_all: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """[M] one-step prediction error of the current fitted dynamics on new samples (NaN
+        before the first fit, or where the samples are not finite)."""
+        from gps_idg.algorithms.dynamics import prediction_error
 
-            pre_error = float(np.mean([prediction_error(self.dynamics_of(m), X_all[m], W[m])
-                                       for m in range(self.M)]))
-        dyns = [model.update(X_all[m], W[m]) for m, model in enumerate(self.models)]
+        if self.dynamics is None:
+            return np.full(self.M, np.nan)
+        out = np.full(self.M, np.nan)
+        for m in range(self.M):
+            if np.all(np.isfinite(X_all[m])) and np.all(np.isfinite(W[m])):
+                with np.errstate(all="ignore"):
+                    out[m] = prediction_error(self.dynamics_of(m), X_all[m], W[m])
+        return out
+
+    def fit_dynamics(self, X_all: np.ndarray, W: np.ndarray,
+                     keep: np.ndarray | None = None) -> dict[str, float]:
+        """Fit each condition's dynamics on its samples; returns the diagnostics to log.
+
+        ``keep`` [M] bool marks conditions whose samples are not used (a rejected step): their
+        model, buffer and fitted dynamics stay as they were.
+        """
+        keep = np.zeros(self.M, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+        errors = self.prediction_errors(X_all, W)  # last iteration's model on these new samples
+        pre_error = float(np.mean(errors[~keep])) if np.any(~keep) else np.nan
+        dyns = [self.dynamics_of(m) if keep[m] else model.update(X_all[m], W[m])
+                for m, model in enumerate(self.models)]
         self.dynamics = _stack_dynamics(dyns)
         diags = [model.diagnostics() for model in self.models]
         mix = [d.mixture for d in diags if d.mixture is not None]
@@ -342,16 +444,29 @@ class LocalControllers:
         """
         dynamics = self.dynamics if dynamics is None else dynamics
         out: dict[str, np.ndarray] = {}
-        if self.previous is not None:
+        if self.previous is not None and self.previous.stepped is not None:
             p = self.previous
-            prev_laplace = cstep_lib.laplace_cost(p.reference, p.dynamics, p.Cm, p.cv, p.cc)
-            prev_predicted = cstep_lib.laplace_cost(reference, p.dynamics, p.Cm, p.cv, p.cc)
-            cur_laplace = cstep_lib.laplace_cost(reference, dynamics, Cm, cv, cc)
-            predicted, actual = cstep_lib.step_improvements(prev_laplace, prev_predicted, cur_laplace)
-            self.step_mult = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
+            predicted, actual = step_improvements(p, reference, dynamics, Cm, cv, cc)
             out = {"predicted": predicted, "actual": actual}
+            use = ~self.hold
+            if self.step.rule == "mean" and np.any(use):
+                predicted = np.full(self.M, np.mean(predicted[use]))
+                actual = np.full(self.M, np.mean(actual[use]))
+            new = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
+            self.step_mult = np.where(use, new, self.step_mult)
+        self.hold = np.zeros(self.M, dtype=bool)
         self.previous = _Previous(reference, dynamics, Cm, cv, cc)
         return out
+
+    def reject(self, rejected: np.ndarray, restore: LinearGaussianPolicy) -> None:
+        """Undo the last C-step of the ``rejected`` conditions: their controllers become those
+        of ``restore``, step_mult the minimum, and the step rule skips them next iteration."""
+        rejected = np.asarray(rejected, dtype=bool)
+        self.controllers = _select(rejected, restore, self.controllers)
+        self.step_mult = np.where(rejected, self.step.min_step_mult, self.step_mult)
+        self.hold = self.hold | rejected
+        if self.previous is not None and self.previous.stepped is not None:
+            self.previous.stepped = _select(rejected, restore, self.previous.stepped)
 
     def c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray) -> cstep_lib.CStepResult:
         """KL-constrained LQR on the fitted dynamics for every condition; updates the controllers.
@@ -368,9 +483,15 @@ class LocalControllers:
             self.failed = np.zeros(self.M, dtype=bool)
         except cstep_lib.NonPositiveDefiniteError:
             res = self._c_step_per_condition(reference, Cm, cv, eps)
-        self.controllers = res.policy
+        self._stepped(res.policy)
         self.eta = np.asarray(res.eta, dtype=float)
         return res
+
+    def _stepped(self, policy: LinearGaussianPolicy) -> None:
+        """The C-step's new controllers, remembered for the next step-size rule."""
+        self.controllers = policy
+        if self.previous is not None:
+            self.previous.stepped = policy
 
     def _c_step_per_condition(self, reference, Cm, cv, eps) -> cstep_lib.CStepResult:
         import warnings
@@ -410,7 +531,7 @@ class LocalControllers:
         """The KL-constrained game on the dynamics over [x, u, v]; updates the u controllers."""
         eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, reference.T)
         res = kl_constrained_game_step(self.dynamics, Cm, cv, reference, eps, self.eta, config)
-        self.controllers = res.policy
+        self._stepped(res.policy)
         self.eta = np.asarray(res.eta, dtype=float)
         return res
 
@@ -420,11 +541,12 @@ class LocalControllers:
         if self.previous is not None:
             p = self.previous
             prev = {"reference": _policy_state(p.reference), "dynamics": _dynamics_state(p.dynamics),
-                    "Cm": p.Cm, "cv": p.cv, "cc": p.cc}
+                    "Cm": p.Cm, "cv": p.cv, "cc": p.cc,
+                    "stepped": None if p.stepped is None else _policy_state(p.stepped)}
         return {
             "controllers": _policy_state(self.controllers),
             "models": [_model_state(m) for m in self.models],
-            "eta": self.eta, "step_mult": self.step_mult,
+            "eta": self.eta, "step_mult": self.step_mult, "hold": self.hold,
             "dynamics": None if self.dynamics is None else _dynamics_state(self.dynamics),
             "previous": prev,
         }
@@ -433,11 +555,52 @@ class LocalControllers:
         self.controllers = _policy_from(state["controllers"])
         for model, s in zip(self.models, state["models"]):
             _load_model_state(model, s)
-        self.eta, self.step_mult = state["eta"], state["step_mult"]
+        self.eta, self.step_mult, self.hold = state["eta"], state["step_mult"], state["hold"]
         self.dynamics = None if state["dynamics"] is None else LinearGaussianDynamics(**state["dynamics"])
         p = state["previous"]
         self.previous = None if p is None else _Previous(
-            _policy_from(p["reference"]), LinearGaussianDynamics(**p["dynamics"]), p["Cm"], p["cv"], p["cc"])
+            _policy_from(p["reference"]), LinearGaussianDynamics(**p["dynamics"]), p["Cm"], p["cv"], p["cc"],
+            None if p["stepped"] is None else _policy_from(p["stepped"]))
+
+
+def step_improvements(previous: _Previous, reference: LinearGaussianPolicy,
+                      dynamics: LinearGaussianDynamics, Cm: np.ndarray, cv: np.ndarray,
+                      cc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted, actual) improvement [M] of the last C-step (docs/gps.md, step-size rule).
+
+    predicted: the previous reference's expected cost minus that of the controllers the
+    previous C-step produced, both under the previous dynamics and cost; actual: the previous
+    reference's expected cost minus the current reference's under the current dynamics and
+    cost. For traj_opt the reference is the sampled controller (so the previous C-step's output
+    is the current reference); for MDGPS it is the linearised network.
+    """
+    p = previous
+    prev_laplace = cstep_lib.laplace_cost(p.reference, p.dynamics, p.Cm, p.cv, p.cc)
+    prev_predicted = cstep_lib.laplace_cost(p.stepped, p.dynamics, p.Cm, p.cv, p.cc)
+    cur_laplace = cstep_lib.laplace_cost(reference, dynamics, Cm, cv, cc)
+    return cstep_lib.step_improvements(prev_laplace, prev_predicted, cur_laplace)
+
+
+def _select(mask: np.ndarray, a: LinearGaussianPolicy, b: LinearGaussianPolicy) -> LinearGaussianPolicy:
+    """Per condition m: a[m] where mask[m], else b[m]."""
+    return LinearGaussianPolicy.stack([a[m] if mask[m] else b[m] for m in range(len(mask))])
+
+
+_SAMPLE_FIELDS = ("X", "U", "V", "X_final", "noise", "v_noise", "clipped")
+
+
+def _accepted_state(acc: dict) -> dict:
+    return {"samples": {k: getattr(acc["samples"], k) for k in _SAMPLE_FIELDS},
+            "controllers": _policy_state(acc["controllers"]),
+            "adversary": None if acc["adversary"] is None else _policy_state(acc["adversary"]),
+            "cost": acc["cost"], "prediction_error": acc["prediction_error"]}
+
+
+def _accepted_from(state: dict) -> dict:
+    return {"samples": sampling.Samples(**state["samples"]),
+            "controllers": _policy_from(state["controllers"]),
+            "adversary": None if state["adversary"] is None else _policy_from(state["adversary"]),
+            "cost": state["cost"], "prediction_error": state["prediction_error"]}
 
 
 def _policy_state(p: LinearGaussianPolicy) -> dict:
@@ -561,6 +724,13 @@ class GPS:
                                   for _ in self.envs]
         self.iteration_index = 0
         self.history: list[dict] = []
+        self.cost_floor = np.array([_cost_floor(fn, self.T) for fn in self.costs])
+        """[M] lower bound of each condition's total cost (NaN where the cost has none)."""
+        self.sstep_states: list[np.ndarray] = []
+        """States [M, N, T, dX] of the previous iterations' samples the S-step also trains on."""
+        self.accepted: dict[str, Any] | None = None
+        """Per condition, the last accepted samples, the controllers (and adversary) that
+        produced them, their mean cost and prediction error (the guarded step's reference)."""
 
     @property
     def M(self) -> int:
@@ -602,8 +772,17 @@ class GPS:
         prc = np.broadcast_to(c.inv_pol_covar[:, None], X.shape[:3] + (self.dU, self.dU))
         return mu, prc
 
-    def _s_step(self, X: np.ndarray) -> dict[str, float]:
+    def _s_step(self, X: np.ndarray, remember: bool = False) -> dict[str, float]:
+        """Train the network on the local controllers' actions at X and, with
+        `sstep_buffer` > 1, at the states of the previous iterations' samples (the current
+        controllers' actions there). `remember` adds X to that buffer."""
         cfg = self.config.sstep
+        keep = self.config.sstep_buffer - 1
+        past = self.sstep_states[-keep:] if keep else []
+        if remember:
+            self.sstep_states = (past + [X])[-max(keep, 1):] if keep else []
+        if past:
+            X = np.concatenate(past + [X], axis=1)
         mu, prc = self._targets(X)
         seed = int(self.rng.integers(2**31))
         res = self.policy.fit(self.observation(X), mu, prc, seed=seed, config=cfg)
@@ -622,23 +801,67 @@ class GPS:
                                     np.stack([l.pol_S for l in lins]))
 
     def evaluate(self) -> dict[str, Any]:
-        """Noiseless rollouts of the network policy (mdgps) or the local controllers (traj_opt)."""
+        """The network policy (mdgps) or the local controllers (traj_opt) on the training (and
+        held-out) conditions: one noiseless rollout per condition (success, final distance,
+        cost) and `eval_noisy_rollouts` noisy ones (success rate per condition)."""
         out: dict[str, Any] = {}
+        rng = np.random.default_rng([self.seed, 3, self.iteration_index])
         if self.policy is None:
-            train = sampling.sample_noiseless(self.envs, self.local.controllers)
+            controller = self.local.controllers
         else:
-            train = sampling.sample_noiseless(self.envs, self.network_controller(self.observation))
-        metrics = _metrics(self.envs, train)
-        out["train_success"] = metrics["success"]
-        out["train_final_distance"] = metrics["distance"]
-        out["train_cost"] = self.total_cost(self.costs, train)[:, 0]
+            controller = self.network_controller(self.observation)
+        out.update(self._evaluate_on("train", self.envs, self.costs, controller, rng))
+        if self.policy is not None:  # the teachers, to compare with the network
+            local = sampling.sample_noiseless(self.envs, self.local.controllers)
+            lm = _metrics(self.envs, local)
+            out["local_success"], out["local_final_distance"] = lm["success"], lm["distance"]
         if self.policy is not None and self.heldout_envs:
-            held = sampling.sample_noiseless(self.heldout_envs, self.network_controller(self.heldout_observation))
-            hm = _metrics(self.heldout_envs, held)
-            out["heldout_success"] = hm["success"]
-            out["heldout_final_distance"] = hm["distance"]
-            out["heldout_cost"] = self.total_cost(self.heldout_costs, held)[:, 0]
+            out.update(self._evaluate_on("heldout", self.heldout_envs, self.heldout_costs,
+                                         self.network_controller(self.heldout_observation), rng))
         return out
+
+    def _evaluate_on(self, prefix: str, envs, cost_fns, controller, rng) -> dict[str, Any]:
+        clean = sampling.sample_noiseless(envs, controller)
+        metrics = _metrics(envs, clean)
+        out = {f"{prefix}_success": metrics["success"],
+               f"{prefix}_final_distance": metrics["distance"],
+               f"{prefix}_cost": self.total_cost(cost_fns, clean)[:, 0]}
+        n = self.config.eval_noisy_rollouts
+        if n:
+            noisy = sampling.sample(envs, controller, n, rng, self.config.noise)
+            out[f"{prefix}_success_noisy"] = rollout_metrics(envs, noisy)["success"].mean(axis=1)
+        return out
+
+    # ---------------------------------------------------------------- the guarded step
+    def _guard(self, samples: sampling.Samples, W: np.ndarray, cost: np.ndarray,
+               sampled_from: LinearGaussianPolicy) -> tuple[sampling.Samples, np.ndarray, list[str]]:
+        """Check the new samples against the last accepted ones; returns the samples to learn
+        from (the last accepted ones in place of the rejected conditions'), the rejected mask
+        and the reasons. Remembers the accepted samples and controllers for the next check."""
+        errors = self.local.prediction_errors(samples.X_all, W)
+        rejected, reasons = np.zeros(self.M, dtype=bool), [""] * self.M
+        acc = self.accepted
+        if acc is not None and self.config.guard.enabled:
+            rejected, reasons = diverged(samples, cost, errors, acc["cost"], acc["prediction_error"],
+                                         self.config.guard, self.cost_floor)
+        if rejected.any():
+            import warnings
+
+            for m in np.flatnonzero(rejected):
+                warnings.warn(f"iteration {self.iteration_index}, condition {m}: step rejected "
+                              f"({reasons[m]}); its previous controller is restored", RuntimeWarning,
+                              stacklevel=3)
+            samples = _merge_samples(rejected, acc["samples"], samples)
+            cost = np.where(rejected, acc["cost"], cost)
+            errors = np.where(rejected, acc["prediction_error"], errors)
+            sampled_from = _select(rejected, acc["controllers"], sampled_from)
+        adversary = self.adversary
+        if adversary is not None and acc is not None and rejected.any():
+            adversary = _select(rejected, acc["adversary"], adversary)
+            self.adversary = adversary
+        self.accepted = {"samples": samples, "controllers": sampled_from, "adversary": adversary,
+                         "cost": cost, "prediction_error": errors}
+        return samples, rejected, reasons
 
     # ---------------------------------------------------------------- the iteration
     def iteration(self) -> dict[str, Any]:
@@ -655,9 +878,17 @@ class GPS:
         samples = sampling.sample(self.envs, rollout_policy, cfg.num_samples, self.rng, cfg.noise,
                                   adversary=None if self.adversary is None else bounded(self.adversary, self.bound))
         W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
+        with np.errstate(all="ignore"):
+            raw_cost = self.total_cost(self.costs, samples).mean(axis=1)
+        clipped_share = (np.zeros(self.M) if samples.clipped is None
+                         else samples.clipped.reshape(self.M, -1).mean(axis=1))
+        samples, rejected, reasons = self._guard(samples, W, raw_cost, sampled_from)
+        if rejected.any():
+            W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
+            sampled_from = self.accepted["controllers"]
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
 
-        logs = self.local.fit_dynamics(samples.X_all, W)
+        logs = self.local.fit_dynamics(samples.X_all, W, keep=rejected)
         times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
 
         if self.game:
@@ -665,7 +896,7 @@ class GPS:
         run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
         quad = expand_cost(run, fin, samples.X_all, W)
         Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
-        sample_cost = self.total_cost(self.costs, samples).mean(axis=1)
+        sample_cost = raw_cost  # of this iteration's own rollouts, rejected or not
 
         sstep_logs: dict[str, float] = {}
         times["sstep"] = 0.0
@@ -690,11 +921,15 @@ class GPS:
             improvement = self.local.adjust_step(reference, Cm, cv, cc)
             step_mult = self.local.step_mult.copy()
             res = self.local.c_step(reference, Cm, cv)
+        if rejected.any():  # the rejected conditions keep the controllers of their last accepted samples
+            self.local.reject(rejected, self.accepted["controllers"])
+            if self.game:
+                self.adversary = _select(rejected, self.accepted["adversary"], self.adversary)
         times["cstep"] = time.perf_counter() - tic
 
         if self.policy is not None:
             tic = time.perf_counter()
-            sstep_logs = self._s_step(samples.X)
+            sstep_logs = self._s_step(samples.X, remember=True)
             times["sstep"] += time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -712,6 +947,9 @@ class GPS:
             "dual_iterations": np.asarray(res.iterations),
             "cstep_converged": np.asarray(res.converged),
             "cstep_failed": self.local.failed.copy(),
+            "rejected": rejected,
+            "rejected_reason": reasons,
+            "clipped_share": clipped_share,
             **{k.split("/")[1]: v for k, v in logs.items()},
             **{k.split("/")[1]: v for k, v in sstep_logs.items()},
             **evaluation,
@@ -746,6 +984,16 @@ class GPS:
             if "predicted_improvement" in record:
                 scalars[f"cost/predicted_improvement_{m}"] = record["predicted_improvement"][m]
                 scalars[f"cost/actual_improvement_{m}"] = record["actual_improvement"][m]
+        scalars["guard/rejected"] = float(np.sum(record["rejected"]))
+        scalars["guard/clipped_share"] = float(np.mean(record["clipped_share"]))
+        for m in range(self.M):
+            scalars[f"guard/rejected_condition_{m}"] = float(record["rejected"][m])
+        if "local_success" in record:
+            scalars["eval/local_success_rate"] = float(np.mean(record["local_success"]))
+        if "train_success_noisy" in record:
+            scalars["eval/train_success_rate_noisy"] = float(np.mean(record["train_success_noisy"]))
+        if "heldout_success_noisy" in record:
+            scalars["eval/heldout_success_rate_noisy"] = _mean_metric(record["heldout_success_noisy"])
         if "train_success" in record:
             scalars["eval/train_success_rate"] = float(np.mean(record["train_success"]))
             scalars["eval/train_final_distance"] = float(np.mean(record["train_final_distance"]))
@@ -768,6 +1016,8 @@ class GPS:
             "rng": _rng_state(self.rng),
             "local": self.local.state_dict(),
             "history": self.history,
+            "accepted": None if self.accepted is None else _accepted_state(self.accepted),
+            "sstep_states": list(self.sstep_states),
         }
         if self.adversary is not None:
             state["adversary"] = _policy_state(self.adversary)
@@ -783,6 +1033,8 @@ class GPS:
         _set_rng_state(self.rng, state["rng"])
         self.local.load_state_dict(state["local"])
         self.history = list(state["history"])
+        self.accepted = None if state["accepted"] is None else _accepted_from(state["accepted"])
+        self.sstep_states = list(state["sstep_states"])
         if "adversary" in state:
             self.adversary = _policy_from(state["adversary"])
         if self.policy is not None:
@@ -810,6 +1062,36 @@ def _stack_derivatives(parts: Sequence[costs_lib.CostDerivatives]) -> costs_lib.
     names = ("l", "lx", "lu", "lxx", "luu", "lux")
     return costs_lib.CostDerivatives(**{n: np.stack([getattr(p, n) for p in parts]) for n in names},
                                      dV=parts[0].dV)
+
+
+def _cost_floor(cost_fn: Any, T: int) -> float:
+    """The lower bound of a task cost over a whole episode, NaN where it is not known."""
+    try:
+        return float(cost_fn.minimum(T))
+    except (NotImplementedError, ValueError, AttributeError):
+        return float("nan")
+
+
+def rollout_metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
+    """Task metrics of every rollout: distance [M, N] and success [M, N]."""
+    X_all = samples.X_all
+    out = [env.metrics(X_all[m]) for m, env in enumerate(envs)]
+    return {
+        "distance": np.stack([np.asarray(o["distance"], dtype=float).reshape(-1) for o in out]),
+        "success": np.stack([np.asarray(o["success"], dtype=bool).reshape(-1) for o in out]),
+    }
+
+
+def _merge_samples(mask: np.ndarray, a: sampling.Samples, b: sampling.Samples) -> sampling.Samples:
+    """Per condition m: the rollouts of a where mask[m], else those of b."""
+    def pick(x, y):
+        if x is None or y is None:
+            return None
+        return np.where(np.reshape(mask, (-1,) + (1,) * (x.ndim - 1)), x, y)
+
+    return sampling.Samples(X=pick(a.X, b.X), U=pick(a.U, b.U), V=pick(a.V, b.V),
+                            X_final=pick(a.X_final, b.X_final), noise=pick(a.noise, b.noise),
+                            v_noise=pick(a.v_noise, b.v_noise), clipped=pick(a.clipped, b.clipped))
 
 
 def _metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
@@ -931,6 +1213,8 @@ class Adversary:
         self.penalty = costs_lib.DisturbancePenalty(gamma=self.gamma, form=config.penalty, wv=wv)
         self._unit_penalty = dataclasses.replace(self.penalty, gamma=1.0)
         self.history: list[dict] = []
+        self.best_controllers: LinearGaussianPolicy = self.local.controllers
+        """Per condition, the controller of the best adversary found by `run` (the initial one before)."""
 
     def _effort(self, V: np.ndarray) -> np.ndarray:
         """g(v_t) summed over time [M, N] (the penalty at gamma = 1, so it does not depend on gamma)."""
@@ -1000,10 +1284,13 @@ class Adversary:
         with the largest objective sum_t c - gamma g. So the reported optimum is never below
         doing nothing, and a late C-step that overshoots on the real system does not hide an
         earlier, better adversary. `best_iteration` says where it came from (0: the initial one).
+        The controllers of these best adversaries, per condition, are kept as `best_controllers`
+        (further evaluation: `best_adversary`).
         """
         with threadpool_limits(limits=1, user_api="blas"):
             best = self.evaluate()
         best["best_iteration"] = np.zeros(len(self.envs), dtype=int)
+        self.best_controllers = self.local.controllers
         for i in range(self.config.iterations):
             rec = self.iteration()
             if monitor is not None and label:
@@ -1015,4 +1302,19 @@ class Adversary:
             for key, value in cur.items():
                 best[key] = np.where(better, value, best[key])
             best["best_iteration"] = np.where(better, i + 1, best["best_iteration"])
+            if better.any():
+                current = self.local.controllers
+                self.best_controllers = LinearGaussianPolicy.stack(
+                    [current[m] if better[m] else self.best_controllers[m] for m in range(len(better))])
         return best
+
+    def best_adversary(self) -> Callable:
+        """The best adversaries of `run`, as a sampler controller of their clipped mean actions:
+        the noiseless attack that `run` evaluated, whatever noise the sampler feeds it."""
+        controllers, bound = self.best_controllers, self.bound
+
+        def act(t: int, x: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+            v = controllers.act(t, x, None)
+            return v if bound is None else np.clip(v, -bound, bound)
+
+        return act

@@ -5,10 +5,19 @@ disturbance v, added to the policy's torques in the same episode) that maximise
 E[sum_t c(x_t, u_t) - gamma g(v_t)]. Per gamma we record the adversary's objective, the policy's
 cost, success and final distance under attack, and the adversary's effort sum_t g(v_t).
 
+Evaluation: the nominal policy and the policy under each gamma's best adversary are rolled out
+once without noise and `eval_rollouts` times with a small action noise on u (the same draws for
+the nominal policy and every adversary: common random numbers); the success rate and the mean
+cost over these rollouts are what the acceptance rule reads.
+
 gamma* is the smallest gamma of the sweep from which on (for it and every larger gamma) the
-policy meets the acceptance rule (success on at least `min_success` conditions); the robustness
-margin is 1 / gamma*. An optional geometric bisection refines gamma* between the largest
-failing and the smallest accepted sweep points. docs/robustness.md explains how to read it.
+policy meets the acceptance rule: by default relative to the policy's own nominal performance
+(success rate within `success_tolerance` of the nominal rate, cost above the cost's floor within
+`cost_factor` of the nominal), or the absolute `min_success`. It is censored when the sweep does
+not bracket it (`censored_gamma_star`), and refined by geometric bisection when it is interior.
+The second, threshold-free figure is the performance-robustness tradeoff: the cost ratio under
+attack against the adversary's effort, summarised as the gamma at which the cost doubles
+(`cost_double_gamma`) and the area `tradeoff_area`. docs/robustness.md explains how to read them.
 
 Gammas are independent: each runs from the same seed (common random numbers, which also makes
 the curve smoother), in worker processes when `workers > 1`, with results identical to a
@@ -21,25 +30,35 @@ import concurrent.futures
 import contextlib
 import csv
 import io
+import math
 import multiprocessing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from gps_idg import checkpoint
 from gps_idg.algorithms.gps import AdversaryConfig
 from gps_idg.algorithms.idg import closed_loop_hinf_sq, critical_gamma
 from gps_idg.config import require
+from gps_idg.sampling import NoiseConfig
 
 __all__ = [
     "PAPER_GAMMAS",
     "RobustnessConfig",
+    "Acceptance",
+    "Censored",
     "run_sweep",
     "gamma_star",
+    "censored_gamma_star",
+    "cost_double_gamma",
+    "tradeoff_area",
     "bisect_gamma_star",
     "accepted",
+    "evaluate_rollouts",
+    "pooled",
     "critical_gamma",
     "closed_loop_hinf_sq",
     "plot_robustness",
@@ -48,19 +67,46 @@ __all__ = [
 PAPER_GAMMAS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.5, 1.5, 2.0, 3.0, 5.0, 7.0)
 """The gamma sweep of the seed paper's peg-insertion figure."""
 
+COST_DOUBLE = 2.0
+"""The cost ratio that `gamma_cost_double` reads: the attacked excess cost twice the nominal."""
+
+NOMINAL_FAILS = "nominal policy fails"
+EVERY_ATTACK_BREAKS_IT = "every attack breaks it"
+LARGEST_GAMMA_BREAKS_IT = "the attack at the largest gamma breaks it"
+EVERY_GAMMA_PASSES = "every gamma passes"
+
 
 @dataclass(frozen=True)
 class RobustnessConfig:
-    """The gamma sweep of the brittleness test."""
+    """The gamma sweep of the brittleness test and its acceptance rule (docs/robustness.md)."""
 
     gammas: tuple[float, ...] = PAPER_GAMMAS
     """Penalty weights of the adversary's effort, swept (any order; reported sorted)."""
     adversary: AdversaryConfig = AdversaryConfig()
     """Adversary training per gamma."""
+    acceptance: Literal["relative", "absolute"] = "relative"
+    """`relative`: under attack the policy keeps its nominal success rate within
+    `success_tolerance` and its cost within `cost_factor` of the nominal cost (both above the
+    cost's floor); `absolute`: the success rate under attack times the number of conditions is
+    at least `min_success` (with `eval_rollouts = 0`, the earlier rule on one noiseless rollout)."""
+    success_tolerance: float = 0.25
+    """Relative rule: success_rate_attacked >= nominal_success_rate - this (0.25: one of four
+    conditions' worth of rollouts)."""
+    cost_factor: float = 2.0
+    """Relative rule: (cost_attacked - floor) <= this * (nominal_cost - floor), with the mean
+    costs over the evaluation rollouts and floor the task cost's lower bound."""
     min_success: int = 3
-    """Acceptance rule: the policy succeeds on at least this many conditions under attack."""
-    bisection_steps: int = 0
-    """Extra gammas tried by geometric bisection around gamma* (0: the sweep only)."""
+    """Absolute rule: successful conditions needed under attack (as a rate: min_success / M)."""
+    eval_rollouts: int = 4
+    """Noisy evaluation rollouts per condition, besides the noiseless one, of the nominal policy
+    and of the policy under each adversary (0: the noiseless rollout only)."""
+    eval_noise: NoiseConfig = NoiseConfig(scale=0.1)
+    """Action noise of those rollouts, added to the policy's torques: smoothed standard-normal
+    noise times `scale`, in units of the task's torque scale (peg: PR2_GAINS, else 1). The draws
+    come from the run's seed and are the same for the nominal policy and every adversary."""
+    bisection_steps: int = 3
+    """Geometric bisection steps between the largest failing sweep gamma and gamma* when the
+    transition is interior (each trains one more adversary; 0: the sweep only)."""
     policy_checkpoint: str = ""
     """A run directory (or its checkpoint.pt) whose trained policy to test; "" trains it here."""
     pool_adversaries: bool = True
@@ -69,14 +115,91 @@ class RobustnessConfig:
 
     def __post_init__(self) -> None:
         require(len(self.gammas) > 0, "gammas", "needs at least one gamma")
-        require(all(g > 0 for g in self.gammas), "gammas", f"must all be > 0, got {self.gammas}")
+        require(all(g > 0 and math.isfinite(g) for g in self.gammas), "gammas",
+                f"must all be finite and > 0, got {self.gammas}")
+        require(0.0 <= self.success_tolerance <= 1.0, "success_tolerance",
+                f"must be in [0, 1], got {self.success_tolerance}")
+        require(self.cost_factor >= 1.0, "cost_factor", f"must be >= 1, got {self.cost_factor}")
         require(self.min_success >= 0, "min_success", f"must be >= 0, got {self.min_success}")
+        require(self.eval_rollouts >= 0, "eval_rollouts", f"must be >= 0, got {self.eval_rollouts}")
+        require(self.eval_noise.scale >= 0, "eval_noise.scale", f"must be >= 0, got {self.eval_noise.scale}")
         require(self.bisection_steps >= 0, "bisection_steps", f"must be >= 0, got {self.bisection_steps}")
 
 
 def accepted(success: Sequence[bool], min_success: int) -> bool:
-    """The acceptance rule: at least `min_success` successful conditions."""
+    """The absolute rule on one rollout per condition: at least `min_success` successes."""
     return int(np.sum(np.asarray(success, dtype=bool))) >= min_success
+
+
+_SLACK = 1e-9  # rates are ratios of small integers; compare them with this slack
+
+
+@dataclass(frozen=True)
+class Acceptance:
+    """The acceptance rule of one sweep: the config's rule with the nominal policy's numbers.
+
+    Costs are compared above the task cost's floor (its lower bound, `TrajectoryCost.minimum`):
+    the excess cost c - floor is >= 0, so its ratio is defined whatever the sign of c (the peg's
+    cost is negative near the goal). `__call__` judges one gamma's result (per-condition
+    `success_rate` and `eval_cost`).
+    """
+
+    rule: Literal["relative", "absolute"]
+    """Which rule (`RobustnessConfig.acceptance`)."""
+    nominal_success_rate: float
+    """Success rate of the nominal policy over its evaluation rollouts and conditions."""
+    nominal_cost: float
+    """Mean cost of the nominal policy over its evaluation rollouts and conditions."""
+    cost_floor: float
+    """Mean over conditions of the task cost's lower bound."""
+    success_tolerance: float
+    """Relative rule: allowed drop of the success rate."""
+    cost_factor: float
+    """Relative rule: allowed factor on the excess cost."""
+    min_success: int
+    """Absolute rule: successful conditions needed."""
+    conditions: int
+    """Number of conditions M."""
+
+    @classmethod
+    def of(cls, config: RobustnessConfig, nominal: dict) -> "Acceptance":
+        """The rule of `config` for a nominal evaluation (per-condition `success_rate`,
+        `eval_cost`, `cost_floor`, as `_nominal` returns it)."""
+        return cls(rule=config.acceptance,
+                   nominal_success_rate=float(np.mean(nominal["success_rate"])),
+                   nominal_cost=float(np.mean(nominal["eval_cost"])),
+                   cost_floor=float(np.mean(nominal["cost_floor"])),
+                   success_tolerance=config.success_tolerance, cost_factor=config.cost_factor,
+                   min_success=config.min_success, conditions=len(nominal["success_rate"]))
+
+    def cost_ratio(self, eval_cost: Sequence[float]) -> float:
+        """(mean cost - floor) / (nominal cost - floor); inf where it is not defined (a
+        non-finite cost, or a nominal cost at the floor)."""
+        excess_nominal = self.nominal_cost - self.cost_floor
+        excess = float(np.mean(eval_cost)) - self.cost_floor
+        if not (math.isfinite(excess) and math.isfinite(excess_nominal)) or excess_nominal <= 0:
+            return math.inf
+        return max(excess, 0.0) / excess_nominal
+
+    def _passes(self, success_rate: float, cost_ratio: float) -> bool:
+        if self.rule == "absolute":
+            return success_rate * self.conditions >= self.min_success - _SLACK
+        return (success_rate >= self.nominal_success_rate - self.success_tolerance - _SLACK
+                and cost_ratio <= self.cost_factor)
+
+    @property
+    def nominal_ok(self) -> bool:
+        """Whether the nominal policy itself is acceptable: a success rate > 0 and a finite
+        cost (relative rule), or at least `min_success` successful conditions (absolute)."""
+        if self.rule == "relative":
+            return self.nominal_success_rate > 0 and math.isfinite(self.cost_ratio([self.nominal_cost]))
+        return self._passes(self.nominal_success_rate, 1.0)
+
+    def __call__(self, result: dict) -> bool:
+        """Whether the policy meets the rule under one gamma's (or pooled) attack."""
+        if not self.nominal_ok:
+            return False
+        return self._passes(float(np.mean(result["success_rate"])), self.cost_ratio(result["eval_cost"]))
 
 
 def gamma_star(gammas: Sequence[float], ok: Sequence[bool]) -> float | None:
@@ -92,6 +215,83 @@ def gamma_star(gammas: Sequence[float], ok: Sequence[bool]) -> float | None:
     return star
 
 
+@dataclass(frozen=True)
+class Censored:
+    """A robustness figure read off a sweep, with its censoring."""
+
+    value: float
+    """The figure where the sweep brackets it; otherwise the bound: the smallest gamma (left
+    censored) or the largest (right censored)."""
+    censored: Literal["none", "left", "right"]
+    """`none`: interior; `left`: the true value is <= `value`; `right`: it is > `value`."""
+    reason: str | None = None
+    """Why it is censored (None when it is not)."""
+
+    def label(self, name: str) -> str:
+        """`name = v`, `name <= v` or `name > v`, as the chart writes it."""
+        op = {"none": "=", "left": "<=", "right": ">"}[self.censored]
+        return f"{name} {op} {self.value:.3g}"
+
+
+def censored_gamma_star(gammas: Sequence[float], ok: Sequence[bool], nominal_ok: bool = True) -> Censored:
+    """gamma* of a sweep with its censoring.
+
+    Every gamma accepted: left censored at the smallest gamma (the policy withstands every
+    attack tried). The largest gamma rejected: right censored at the largest gamma, because the
+    nominal policy itself is not acceptable (`nominal_ok` False), because every gamma is
+    rejected, or because the largest one is. Otherwise the smallest gamma from which on every
+    gamma is accepted (`gamma_star`).
+    """
+    g = sorted(float(x) for x in gammas)
+    if not nominal_ok:
+        return Censored(g[-1], "right", NOMINAL_FAILS)
+    star = gamma_star(gammas, ok)
+    if star is None:
+        reason = EVERY_ATTACK_BREAKS_IT if not any(ok) else LARGEST_GAMMA_BREAKS_IT
+        return Censored(g[-1], "right", reason)
+    if star == g[0]:
+        return Censored(star, "left", EVERY_GAMMA_PASSES)
+    return Censored(star, "none")
+
+
+def cost_double_gamma(gammas: Sequence[float], ratios: Sequence[float], threshold: float = COST_DOUBLE) -> Censored:
+    """The gamma at which the cost ratio under attack falls to `threshold` (2: the excess cost
+    doubles), from which on it stays at or below it, interpolated linearly in (log gamma,
+    log ratio) between the two sweep points around the crossing.
+
+    A ratio that is not finite counts as above the threshold. Left censored (at the smallest
+    gamma) when no gamma exceeds it; right censored (at the largest) when the largest does.
+    """
+    order = np.argsort(gammas)
+    g = np.asarray(gammas, dtype=float)[order]
+    r = np.asarray(ratios, dtype=float)[order]
+    above = ~(r <= threshold)  # NaN counts as above
+    if not above.any():
+        return Censored(float(g[0]), "left", "the cost never doubles")
+    if above[-1]:
+        return Censored(float(g[-1]), "right", "the cost doubles at the largest gamma")
+    i = int(np.flatnonzero(above)[-1])
+    lo, hi = g[i], g[i + 1]
+    if not math.isfinite(r[i]):  # the limit of the interpolation as r[i] grows without bound
+        return Censored(float(hi), "none")
+    log_r_lo, log_r_hi = math.log(r[i]), math.log(max(r[i + 1], 1e-300))
+    t = (log_r_lo - math.log(threshold)) / (log_r_lo - log_r_hi)
+    return Censored(float(math.exp(math.log(lo) + t * (math.log(hi) - math.log(lo)))), "none")
+
+
+def tradeoff_area(gammas: Sequence[float], ratios: Sequence[float]) -> float | None:
+    """Area under the tradeoff curve: the integral over log10 gamma, from the smallest to the
+    largest sweep gamma, of max(0, ln(cost ratio)) (trapezoidal between sweep points; 0 for a
+    single gamma). None when a ratio is not finite."""
+    order = np.argsort(gammas)
+    x = np.log10(np.asarray(gammas, dtype=float)[order])
+    r = np.asarray(ratios, dtype=float)[order]
+    if not np.all(np.isfinite(r)):
+        return None
+    y = np.maximum(np.log(np.maximum(r, 1e-300)), 0.0)
+    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(x)))
+
+
 def judged(done: dict[float, dict], pool: bool) -> dict[float, dict]:
     """The results each gamma is judged by: the pooled view (``pooled``) or its own."""
     return pooled(done) if pool else done
@@ -102,22 +302,23 @@ def bisect_gamma_star(
     gammas: Sequence[float],
     run_gamma: Callable[[float], dict],
     steps: int,
-    min_success: int,
+    accept: Callable[[dict], bool],
     pool: bool,
 ) -> tuple[float | None, float | None]:
     """(gamma*, refined gamma*) of a sweep, refined by ``steps`` geometric bisection steps.
 
-    ``done`` maps each gamma to its result (as ``_run_gamma`` returns it); the bisection runs
-    ``run_gamma`` at sqrt(lo * hi) between the largest failing sweep gamma and gamma*, and adds
-    those results to ``done``. With ``pool`` every decision uses the pooled view (``pooled``),
-    which grows with each new adversary: a point accepted early can fail once a stronger
-    adversary is found. So both values are judged again at the end, under the final pool:
-    gamma* over the sweep gammas, the refined value over every gamma evaluated. Without
-    bisection (``steps`` 0, no failing sweep gamma, or no gamma* at all) both are gamma*.
+    ``done`` maps each gamma to its result (as ``_run_gamma`` returns it) and ``accept`` judges
+    one result (an `Acceptance`); the bisection runs ``run_gamma`` at sqrt(lo * hi) between the
+    largest failing sweep gamma and gamma*, and adds those results to ``done``. With ``pool``
+    every decision uses the pooled view (``pooled``), which grows with each new adversary: a
+    point accepted early can fail once a stronger adversary is found. So both values are judged
+    again at the end, under the final pool: gamma* over the sweep gammas, the refined value over
+    every gamma evaluated. Without bisection (``steps`` 0, no failing sweep gamma, or no gamma*
+    at all: the transition is not interior) both are gamma*. None: the largest gamma fails.
     """
     def star_of(gs: Sequence[float]) -> float | None:
         view = judged(done, pool)
-        return gamma_star(gs, [accepted(view[g]["success"], min_success) for g in gs])
+        return gamma_star(gs, [accept(view[g]) for g in gs])
 
     star = star_of(gammas)
     failing = [g for g in gammas if star is not None and g < star]
@@ -128,11 +329,58 @@ def bisect_gamma_star(
         mid = float(np.sqrt(lo * hi))
         if mid not in done:
             done[mid] = run_gamma(mid)
-        if accepted(judged(done, pool)[mid]["success"], min_success):
+        if accept(judged(done, pool)[mid]):
             hi = mid
         else:
             lo = mid
     return star_of(gammas), star_of(list(done))
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation over several rollouts
+# --------------------------------------------------------------------------------------------
+
+
+EVAL_STREAM = 4
+"""Stream index of the evaluation noise: np.random.default_rng([seed, EVAL_STREAM]) (the
+adversary's own draws use stream 2, the GPS stage's noisy evaluation [seed, 3, iteration])."""
+
+
+def evaluate_rollouts(envs: Sequence[Any], cost_fns: Sequence[Any], policy_act: Callable,
+                      adversary_act: Callable | None, rollouts: int, noise: NoiseConfig,
+                      action_scale: np.ndarray, seed: int) -> dict[str, list]:
+    """The policy (under an attack, or none) over one noiseless and ``rollouts`` noisy
+    rollouts per condition.
+
+    ``policy_act(t, x, noise)`` is the frozen policy's mean (it ignores its noise argument);
+    the noisy rollouts add ``action_scale * eps`` to its actions, eps the smoothed noise of
+    ``noise`` drawn from np.random.default_rng([seed, EVAL_STREAM]). The control noise is drawn
+    first, so every call with the same seed, attacked or not, sees the same eps (common random
+    numbers). ``adversary_act`` should be a deterministic attack (`Adversary.best_adversary`).
+
+    Returns per condition: ``success_rate`` over the 1 + rollouts rollouts, the mean
+    ``eval_cost`` and ``eval_final_distance``, and the noiseless rollout's ``eval_success``.
+    """
+    from gps_idg import sampling
+
+    parts = [sampling.sample_noiseless(envs, policy_act, adversary=adversary_act)]
+    if rollouts > 0:
+        scale = np.asarray(action_scale, dtype=float)
+
+        def noisy(t: int, x: np.ndarray, eps: np.ndarray) -> np.ndarray:
+            return policy_act(t, x, None) + scale * eps
+
+        rng = np.random.default_rng([int(seed), EVAL_STREAM])
+        parts.append(sampling.sample(envs, noisy, rollouts, rng, noise, adversary=adversary_act,
+                                     adversary_noise=NoiseConfig(scale=0.0)))
+    X_all = np.concatenate([p.X_all for p in parts], axis=1)  # [M, 1 + rollouts, T + 1, dX]
+    U = np.concatenate([p.U for p in parts], axis=1)
+    cost = np.stack([fn.total(X_all[m], U[m]) for m, fn in enumerate(cost_fns)])  # [M, N]
+    metrics = [env.metrics(X_all[m]) for m, env in enumerate(envs)]
+    success = np.stack([np.asarray(o["success"], dtype=bool) for o in metrics])  # [M, N]
+    distance = np.stack([np.asarray(o["distance"], dtype=float) for o in metrics])
+    return {"success_rate": success.mean(1).tolist(), "eval_cost": cost.mean(1).tolist(),
+            "eval_final_distance": distance.mean(1).tolist(), "eval_success": success[:, 0].tolist()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,8 +426,21 @@ def _frozen_policy(payload: dict):
         torch.set_num_threads(threads)
 
 
+def _evaluate(payload: dict, envs: Sequence[Any], cost_fns: Sequence[Any], act: Callable,
+              adversary_act: Callable | None) -> dict[str, list]:
+    """`evaluate_rollouts` with the payload's settings (the same seed for every gamma)."""
+    from gps_idg.algorithms.gps import disturbance_scale
+
+    rollouts, noise = payload["evaluation"]
+    scale = disturbance_scale(payload["task"], (), int(envs[0].dU))  # the task's torque scale
+    with threadpool_limits(limits=1, user_api="blas"):
+        return evaluate_rollouts(envs, cost_fns, act, adversary_act, rollouts, noise, scale, payload["seed"])
+
+
 def _run_gamma(payload: dict) -> dict:
-    """Train and evaluate the adversary of one gamma (picklable for worker processes)."""
+    """Train and evaluate the adversary of one gamma (picklable for worker processes): the
+    noiseless evaluation of the best adversary per condition (`Adversary.run`) and its
+    evaluation over several rollouts (`success_rate`, `eval_cost`, `eval_final_distance`)."""
     from gps_idg.algorithms.gps import Adversary
 
     gamma = payload["gamma"]
@@ -187,12 +448,15 @@ def _run_gamma(payload: dict) -> dict:
         adversary = Adversary(act, jac, envs, cost_fns, gamma, payload["adversary"], payload["task"],
                               payload["seed"])
         result = adversary.run()
-    return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()},
+        evaluation = _evaluate(payload, envs, cost_fns, act, adversary.best_adversary())
+    evaluation.pop("eval_success")  # the noiseless rollout again: `success` holds it
+    return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()}, **evaluation,
             "history": adversary.history}
 
 
 def _nominal(payload: dict) -> dict:
-    """The policy without any disturbance: cost, success, distance per condition."""
+    """The policy without any disturbance, per condition: the noiseless rollout's cost, success
+    and distance, the rate and means over the evaluation rollouts, and the cost's floor."""
     from gps_idg import sampling
     from gps_idg.algorithms.gps import _metrics, total_costs
 
@@ -200,8 +464,11 @@ def _nominal(payload: dict) -> dict:
         s = sampling.sample_noiseless(envs, act)
         cost = total_costs(cost_fns, s)[:, 0]
         metrics = _metrics(envs, s)
+        evaluation = _evaluate(payload, envs, cost_fns, act, None)
+        floor = [fn.minimum(int(env.T)) for fn, env in zip(cost_fns, envs)]
+    evaluation.pop("eval_success")
     return {"policy_cost": cost.tolist(), "success": metrics["success"].tolist(),
-            "final_distance": metrics["distance"].tolist()}
+            "final_distance": metrics["distance"].tolist(), **evaluation, "cost_floor": floor}
 
 
 def _map(fn, payloads: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
@@ -231,7 +498,12 @@ def _map(fn, payloads: list[dict], workers: int, progress: bool, desc: str) -> l
 # --------------------------------------------------------------------------------------------
 
 
-_PER_CONDITION = ("objective", "policy_cost", "effort", "success", "final_distance", "best_iteration")
+_PER_CONDITION = ("objective", "policy_cost", "effort", "success", "final_distance", "best_iteration",
+                  "success_rate", "eval_cost", "eval_final_distance")
+"""Per-condition values of a gamma's result: the noiseless evaluation of its best adversary
+(`objective` = c - gamma g, `policy_cost`, `effort`, `success`, `final_distance`,
+`best_iteration`) and its evaluation over several rollouts (`success_rate`, `eval_cost`,
+`eval_final_distance`). Pooling carries them together: each belongs to one adversary."""
 
 
 def pooled(done: dict[float, dict]) -> dict[float, dict]:
@@ -241,10 +513,12 @@ def pooled(done: dict[float, dict]) -> dict[float, dict]:
     task cost c_j and effort g_j, does not depend on gamma. So for gamma_i and each condition the
     adversary maximising c_j - gamma_i g_j over every gamma's result j is a better estimate of the
     optimum than gamma_i's own local search alone. The maximiser of this upper envelope of lines
-    moves to smaller effort and cost as gamma grows, so the pooled curve is monotone.
-    `source_gamma` records, per condition, whose adversary was used.
+    moves to smaller effort and cost as gamma grows, so the pooled curve is monotone. The picked
+    adversary's other values (its success rate and costs over the evaluation rollouts) come with
+    it. `source_gamma` records, per condition, whose adversary was used.
     """
     gammas = sorted(done)
+    carried = [k for k in _PER_CONDITION if k != "objective"]
     out = {}
     for gi in gammas:
         res = {k: np.array(done[gi][k], dtype=float if k not in ("success", "best_iteration") else None)
@@ -256,7 +530,7 @@ def pooled(done: dict[float, dict]) -> dict[float, dict]:
             better = obj > res["objective"] + 1e-12 * np.abs(res["objective"])
             if not better.any():
                 continue
-            for k in ("policy_cost", "effort", "success", "final_distance", "best_iteration"):
+            for k in carried:
                 res[k] = np.where(better, np.asarray(cand[k]), res[k])
             res["objective"] = np.where(better, obj, res["objective"])
             res["source_gamma"] = np.where(better, gj, res["source_gamma"])
@@ -275,80 +549,141 @@ def _load_policy_state(path: str) -> dict:
         raise ValueError(f"{p} holds no trained network policy (an mdgps checkpoint)") from None
 
 
-def _row(result: dict, min_success: int) -> dict:
+def _row(result: dict, accept: Acceptance) -> dict:
     success = np.asarray(result["success"], dtype=bool)
     return {
         "gamma": float(result["gamma"]),
         "adversary_objective": float(np.mean(result["objective"])),
         "adversary_cost": float(-np.mean(result["objective"])),
         "policy_cost": float(np.mean(result["policy_cost"])),
-        "success_rate": float(success.mean()),
+        "eval_cost": float(np.mean(result["eval_cost"])),
+        "cost_ratio": accept.cost_ratio(result["eval_cost"]),
+        "success_rate": float(np.mean(result["success_rate"])),
+        "noiseless_success_rate": float(success.mean()),
         "successes": int(success.sum()),
         "final_distance": float(np.mean(result["final_distance"])),
         "effort": float(np.mean(result["effort"])),
         "sample_objective_last": float(np.mean(result["history"][-1]["sample_objective"])),
-        "accepted": accepted(success, min_success),
+        "accepted": accept(result),
         "per_condition": {k: result[k] for k in _PER_CONDITION + ("source_gamma",) if k in result},
     }
 
 
-CSV_COLUMNS = ("gamma", "adversary_objective", "adversary_cost", "policy_cost", "success_rate", "successes",
-               "final_distance", "effort", "sample_objective_last", "accepted")
+CSV_COLUMNS = ("gamma", "adversary_objective", "adversary_cost", "policy_cost", "eval_cost", "cost_ratio",
+               "success_rate", "noiseless_success_rate", "successes", "final_distance", "effort",
+               "sample_objective_last", "accepted", "gamma_star", "gamma_star_censored",
+               "gamma_cost_double", "gamma_cost_double_censored")
+"""robustness.csv: one row per sweep gamma; the last four columns repeat the sweep's figures and
+their censoring on every row."""
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
+def _write_csv(path: Path, rows: list[dict], figures: dict) -> None:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     for r in rows:
-        writer.writerow({k: r[k] for k in CSV_COLUMNS})
+        writer.writerow({k: figures[k] if k in figures else r[k] for k in CSV_COLUMNS})
     checkpoint.atomic_write_text(path, buf.getvalue())
 
 
-def plot_robustness(rows: list[dict], nominal_cost: float, star: float | None, title: str = ""):
-    """The robustness chart: the adversary's cost per gamma (bars, log gamma axis), and the
-    policy's cost and success under attack (the performance-robustness tradeoff)."""
+def _finite(values: Sequence[float]) -> np.ndarray:
+    a = np.asarray(values, dtype=float)
+    return np.where(np.isfinite(a), a, np.nan)
+
+
+def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | float | None, title: str = "",
+                    cost_double: Censored | None = None, tradeoff: Sequence[dict] = (),
+                    nominal_success_rate: float | None = None, cost_factor: float | None = None):
+    """The robustness chart: the adversary's cost per gamma (bars, log gamma axis); the policy's
+    cost and success rate under attack against gamma; and the performance-robustness tradeoff,
+    the cost ratio under attack against the adversary's effort. gamma* and the cost-doubling
+    gamma are annotated with their censoring ("gamma* <= x", "gamma* > x")."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if star is not None and not isinstance(star, Censored):
+        star = Censored(float(star), "none")
     g = np.array([r["gamma"] for r in rows])
-    adv = np.array([r["adversary_cost"] for r in rows])
-    cost = np.array([r["policy_cost"] for r in rows])
+    adv = _finite([r["adversary_cost"] for r in rows])
+    cost = _finite([r["policy_cost"] for r in rows])
     succ = np.array([r["success_rate"] for r in rows])
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.4))
     width = 0.35 * g  # bars of equal width on the log axis
-    ax0.bar(g, adv, width=width, color=["tab:green" if r["accepted"] else "tab:red" for r in rows],
-            edgecolor="black")
+    ax0.bar(g, np.nan_to_num(adv), width=width,
+            color=["tab:green" if r["accepted"] else "tab:red" for r in rows], edgecolor="black")
     ax0.set_xscale("log")
-    ax0.set_yscale("symlog", linthresh=max(1.0, float(np.min(np.abs(adv[adv != 0]))) if np.any(adv) else 1.0))
+    nonzero = np.abs(adv[np.isfinite(adv) & (adv != 0)])
+    ax0.set_yscale("symlog", linthresh=max(1.0, float(nonzero.min())) if nonzero.size else 1.0)
     ax0.set_xlabel("gamma (penalty on the adversary's effort)")
     ax0.set_ylabel("adversary's optimal cost  sum -c + gamma g")
-    ax0.set_title("Optimal adversarial cost vs gamma")
+    ax0.set_title("Optimal adversarial cost vs gamma (green: accepted)")
     ax0.axhline(0.0, color="black", linewidth=0.5)
     ax1.plot(g, cost, "o-", color="tab:blue", label="policy cost under attack")
     ax1.axhline(nominal_cost, color="tab:blue", linestyle=":", label="nominal cost")
     ax1.set_xscale("log")
-    ax1.set_yscale("log" if np.all(cost > 0) else "symlog")
+    ax1.set_yscale("log" if np.all(cost[np.isfinite(cost)] > 0) else "symlog")
     ax1.set_xlabel("gamma")
     ax1.set_ylabel("policy cost", color="tab:blue")
     twin = ax1.twinx()
-    twin.plot(g, succ, "s--", color="tab:orange", label="success rate")
+    twin.plot(g, succ, "s--", color="tab:orange", label="success rate under attack")
+    if nominal_success_rate is not None:
+        twin.axhline(nominal_success_rate, color="tab:orange", linestyle=":", label="nominal success rate")
     twin.set_ylim(-0.05, 1.05)
     twin.set_ylabel("success rate under attack", color="tab:orange")
     if star is not None:
         for ax in (ax0, ax1):
-            ax.axvline(star, color="gray", linestyle="--")
-        ax1.annotate(f"gamma* = {star:.3g}", xy=(star, 0.9), xycoords=("data", "axes fraction"))
-    ax1.set_title("Performance-robustness tradeoff")
+            ax.axvline(star.value, color="gray", linestyle="--")
+        text = star.label("gamma*") + (f"\n({star.reason})" if star.censored == "right" and star.reason else "")
+        ax1.annotate(text, xy=(star.value, 0.88), xycoords=("data", "axes fraction"), fontsize=9,
+                     ha="right" if star.censored == "right" else "left")
+    ax1.set_title("Policy under attack vs gamma")
     lines = ax1.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
     labels = ax1.get_legend_handles_labels()[1] + twin.get_legend_handles_labels()[1]
-    ax1.legend(lines, labels, loc="best", fontsize=8)
+    ax1.legend(lines, labels, loc="lower right", fontsize=7)
+    # The tradeoff: every adversary found (grey) and the pooled attack per sweep gamma (line).
+    # (log axes: an effort of 0, the attack that does nothing, and ratios <= 0 are not drawn)
+    def positive(values: Sequence[float]) -> np.ndarray:
+        a = _finite(values)
+        return np.where(a > 0, a, np.nan)
+
+    effort = positive([r["effort"] for r in rows])
+    ratio = positive([r["cost_ratio"] for r in rows])
+    if tradeoff:
+        ax2.plot(positive([p["effort"] for p in tradeoff]), positive([p["cost_ratio"] for p in tradeoff]),
+                 "o", color="lightgray", markeredgecolor="gray", label="each adversary found")
+    ax2.plot(effort, ratio, "o-", color="tab:purple", label="attack per sweep gamma (labels: gamma)")
+    for e, rr, gg in zip(effort, ratio, g):
+        if np.isfinite(e) and np.isfinite(rr):
+            ax2.annotate(f"{gg:g}", (e, rr), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    ax2.axhline(1.0, color="black", linestyle=":", linewidth=0.8, label="nominal")
+    ax2.axhline(COST_DOUBLE, color="black", linestyle="--", linewidth=0.8, label="cost doubled")
+    if cost_factor is not None and cost_factor != COST_DOUBLE:
+        ax2.axhline(cost_factor, color="gray", linestyle=":", linewidth=0.8, label="acceptance cost factor")
+    ax2.set_xscale("log")
+    ax2.set_yscale("log")
+    drawn = ratio[np.isfinite(ratio)]
+    ax2.set_ylim(min(0.8, float(drawn.min()) / 1.2) if drawn.size else 0.8,
+                 max(2.5, float(drawn.max()) * 1.5) if drawn.size else 2.5)
+    ax2.set_xlabel("adversary's effort  sum_t g(v_t)")
+    ax2.set_ylabel("cost ratio  (c - floor) / (c_nominal - floor)")
+    title2 = "Performance-robustness tradeoff"
+    if cost_double is not None:
+        title2 += "\ncost doubles at " + cost_double.label("gamma")
+    ax2.set_title(title2, fontsize=10)
+    ax2.legend(loc="upper left", fontsize=7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain Python values for results.json; non-finite numbers become None."""
+    from gps_idg.algorithms.gps import _jsonable as plain
+
+    return plain(value)
 
 
 def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, progress: bool,
@@ -368,10 +703,12 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
 
     policy_config = config.gps.policy if config.gps is not None else PolicyNetConfig()
     base = {"task": task, "adversary": rob.adversary, "seed": config.seed,
-            "policy_config": policy_config, "policy_state": policy_state}
+            "policy_config": policy_config, "policy_state": policy_state,
+            "evaluation": (rob.eval_rollouts, rob.eval_noise)}
     tic = time.perf_counter()
     nominal = _nominal(base)
     nominal_cost = float(np.mean(nominal["policy_cost"]))
+    accept = Acceptance.of(rob, nominal)
 
     done: dict[float, dict] = {}
     partial = run_dir / "robustness_partial.pt"
@@ -389,27 +726,41 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         return judged(done, rob.pool_adversaries)
 
     n_done = len(done)
-    star, refined = bisect_gamma_star(
-        done, gammas, lambda g: _map(_run_gamma, [{**base, "gamma": g}], 1, False, "")[0],
-        rob.bisection_steps, rob.min_success, rob.pool_adversaries)
+    bisect_gamma_star(done, gammas, lambda g: _map(_run_gamma, [{**base, "gamma": g}], 1, False, "")[0],
+                      rob.bisection_steps, accept, rob.pool_adversaries)
     if len(done) > n_done:
         checkpoint.save(partial, {"results": list(done.values())})
-    rows = [_row(view()[g], rob.min_success) for g in gammas]
+    final = view()
+    rows = [_row(final[g], accept) for g in gammas]
+    evaluated = sorted(done)
+    star = censored_gamma_star(gammas, [r["accepted"] for r in rows], accept.nominal_ok)
+    refined = censored_gamma_star(evaluated, [accept(final[g]) for g in evaluated], accept.nominal_ok)
+    ratios = [r["cost_ratio"] for r in rows]
+    cost_double = cost_double_gamma(gammas, ratios)
+    area = tradeoff_area(gammas, ratios)
+    tradeoff = [{"gamma": g, "effort": float(np.mean(done[g]["effort"])),
+                 "cost_ratio": accept.cost_ratio(done[g]["eval_cost"])} for g in evaluated]
     timings["robustness"] = time.perf_counter() - tic
 
-    _write_csv(run_dir / "robustness.csv", rows)
-    fig = plot_robustness(rows, nominal_cost, star, title=config.name)
+    figures = {"gamma_star": star.value, "gamma_star_censored": star.censored,
+               "gamma_cost_double": cost_double.value, "gamma_cost_double_censored": cost_double.censored}
+    _write_csv(run_dir / "robustness.csv", rows, figures)
+    fig = plot_robustness(rows, nominal_cost, star, title=config.name, cost_double=cost_double,
+                          tradeoff=tradeoff, nominal_success_rate=accept.nominal_success_rate,
+                          cost_factor=rob.cost_factor if rob.acceptance == "relative" else None)
     fig.savefig(run_dir / "robustness.png", dpi=120)
     if monitor is not None:
         for i, r in enumerate(rows):
-            monitor.scalars({
+            scalars = {
                 "robustness/adversary_objective": r["adversary_objective"],
                 "robustness/policy_cost": r["policy_cost"],
                 "robustness/success_rate": r["success_rate"],
                 "robustness/final_distance": r["final_distance"],
                 "robustness/effort": r["effort"],
+                "robustness/cost_ratio": r["cost_ratio"],
                 "robustness/log10_gamma": float(np.log10(r["gamma"])),
-            }, i)
+            }
+            monitor.scalars({k: v for k, v in scalars.items() if math.isfinite(v)}, i)
             label = f"{r['gamma']:g}"
             for j, h in enumerate(done[r["gamma"]]["history"]):
                 monitor.scalars({f"adversary_{label}/objective": float(np.mean(h["sample_objective"])),
@@ -420,17 +771,31 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
 
     plt.close(fig)
     largest = rows[-1]
-    return {
+    return _jsonable({
         "gammas": gammas,
         "per_gamma": rows,
         "nominal": nominal,
         "nominal_cost": nominal_cost,
-        "gamma_star": star,
-        "gamma_star_refined": refined,
-        "robustness_margin": None if not star else 1.0 / star,
-        "largest_gamma_cost_ratio": largest["policy_cost"] / nominal_cost if nominal_cost else None,
+        "nominal_success_rate": accept.nominal_success_rate,
+        "nominal_eval_cost": accept.nominal_cost,
+        "cost_floor": accept.cost_floor,
+        "nominal_acceptable": accept.nominal_ok,
+        "acceptance": rob.acceptance,
+        "success_tolerance": rob.success_tolerance,
+        "cost_factor": rob.cost_factor,
         "min_success": rob.min_success,
-        "bisection": sorted((float(g), accepted(r["success"], rob.min_success))
-                            for g, r in view().items()
-                            if g not in gammas),
-    }
+        "eval_rollouts": rob.eval_rollouts,
+        "eval_noise": rob.eval_noise.scale,
+        "gamma_star": star.value,
+        "gamma_star_censored": star.censored,
+        "gamma_star_reason": star.reason,
+        "gamma_star_refined": refined.value,
+        "gamma_star_refined_censored": refined.censored,
+        "robustness_margin": 1.0 / star.value,
+        "gamma_cost_double": cost_double.value,
+        "gamma_cost_double_censored": cost_double.censored,
+        "tradeoff_area": area,
+        "tradeoff": tradeoff,
+        "largest_gamma_cost_ratio": largest["policy_cost"] / nominal_cost if nominal_cost else None,
+        "bisection": [[g, accept(final[g])] for g in evaluated if g not in gammas],
+    })

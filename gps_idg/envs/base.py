@@ -195,6 +195,17 @@ class GpsEnvironment(control.Environment):
         return self._T
 
     @property
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) [dU] of the torques the actuators apply: MuJoCo clamps a command to its
+        ctrlrange where the actuator is ctrllimited (+-inf elsewhere)."""
+        model = self._physics.model
+        limited = np.asarray(model.actuator_ctrllimited[:self.dU], dtype=bool)
+        rng = np.asarray(model.actuator_ctrlrange[:self.dU], dtype=np.float64)
+        low = np.where(limited, rng[:, 0], -np.inf)
+        high = np.where(limited, rng[:, 1], np.inf)
+        return low, high
+
+    @property
     def dt(self) -> float:
         """Control step (seconds)."""
         return self._physics.timestep() * self._n_sub

@@ -1,0 +1,354 @@
+"""The study command on the real experiment configs, CI-sized: outputs and aggregates, a failing
+run, kill -9 and --resume, the Ray backend (a real local instance), --report, invalid input."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import fcntl
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gps_idg import study
+from gps_idg.monitor import tag_is_documented
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBUST = str(ROOT / "experiments/peg_robust")
+ROBUST_IDG = str(ROOT / "experiments/peg_robust_idg")
+
+# CI-sized robustness runs of the real configs (as tests/test_run.py and test_robustness.py).
+SMALL = [
+    "--set", "task.T=20",
+    "--set", "task.heldout_conditions=(4,)",
+    "--set", "gps.iterations=2",
+    "--set", "gps.num_samples=3",
+    "--set", "gps.sstep.iterations=150",
+    "--set", "gps.dynamics.prior.max_clusters=4",
+    "--set", "gps.policy_prior.gmm.max_clusters=4",
+    "--set", "robustness.gammas=(1e-2, 1e2)",
+    "--set", "robustness.adversary.iterations=1",
+    "--set", "robustness.adversary.num_samples=2",
+    "--set", "robustness.adversary.dynamics.prior.max_clusters=4",
+]
+
+# peg_robust whose robustness stage loads a policy that does not exist: it fails at run time
+# (after its GPS stage), where no config validation can catch it.
+BAD_CONFIG = f'''
+from gps_idg.config import apply_overrides, load_experiment
+
+CONFIG = apply_overrides(load_experiment({ROBUST!r}),
+                         ["name=peg_bad_checkpoint", "robustness.policy_checkpoint=/nonexistent/run"])
+'''
+
+
+def _rows(path: Path, experiment: str | None = None) -> list[dict]:
+    """study.csv rows without the wall time (the one column that is not reproducible)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        assert set(r) == set(study.CSV_COLUMNS)
+        r.pop("wall_time_s")
+    return [r for r in rows if experiment is None or r["experiment"] == experiment]
+
+
+def _shared_dir(tmp_path_factory) -> Path:
+    """A directory shared by the pytest-xdist workers of this session (the per-worker base's parent)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@pytest.fixture(scope="session")
+def reference(tmp_path_factory) -> dict:
+    """One uninterrupted 2-seed study of peg_robust, peg_robust_idg and a failing experiment,
+    local backend, 2 jobs; built once per session (under a lock, whichever xdist worker asks first)."""
+    root = _shared_dir(tmp_path_factory) / "study_reference"
+    root.mkdir(exist_ok=True)
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "result.json").is_file():
+            bad = root / "peg_bad_checkpoint"
+            bad.mkdir(exist_ok=True)
+            (bad / "config.py").write_text(BAD_CONFIG)
+            out = root / "out"
+            buf = io.StringIO()
+            tic = time.perf_counter()
+            with contextlib.redirect_stdout(buf):
+                rc = study.main([ROBUST, ROBUST_IDG, str(bad), "--seeds", "0-1", "--jobs", "2", "--out", str(out),
+                                 "--quiet", *SMALL])
+            (root / "result.json").write_text(json.dumps({"rc": rc, "stdout": buf.getvalue(), "out": str(out),
+                                                          "wall_s": time.perf_counter() - tic}))
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    result = json.loads((root / "result.json").read_text())
+    result["out"] = Path(result["out"])
+    return result
+
+
+def test_parse_seeds():
+    assert study.parse_seeds("0-3") == [0, 1, 2, 3]
+    assert study.parse_seeds("5") == [5]
+    assert study.parse_seeds("0,2,4-5,2") == [0, 2, 4, 5]
+    for bad in ("3-1", "a", "1-", "", "1,,2", "-1"):
+        with pytest.raises(study.ConfigError):
+            study.parse_seeds(bad)
+
+
+def test_study_writes_rows_aggregates_and_figures(reference):
+    out = reference["out"]
+    assert reference["rc"] == 1, "a failed run makes the exit code 1"
+    rows = _rows(out / "study.csv")
+    assert [(r["experiment"], r["seed"], r["status"]) for r in rows] == [
+        ("peg_robust", "0", "done"), ("peg_robust", "1", "done"),
+        ("peg_robust_idg", "0", "done"), ("peg_robust_idg", "1", "done"),
+        ("peg_bad_checkpoint", "0", "failed"), ("peg_bad_checkpoint", "1", "failed")]
+    for r in rows:
+        run_dir = out / r["experiment"] / f"seed{r['seed']}"
+        config = json.loads((run_dir / "config.json").read_text())
+        assert config["seed"] == int(r["seed"]) and config["task"]["T"] == 20 and config["workers"] == 1
+        status = json.loads((run_dir / "status.json").read_text())
+        assert status["status"] == r["status"] and status["wall_time_s"] > 0
+        if r["status"] == "failed":
+            assert "/nonexistent/run" in r["error"] and "\n" not in r["error"] and r["error"] == status["error"]
+            assert "Traceback" in (run_dir / "log.txt").read_text()
+            continue
+        # An ordinary run directory, and the row is read from its results.json.
+        assert (run_dir / "checkpoint.pt").is_file() and list((run_dir / "tb").glob("events.out.tfevents.*"))
+        results = json.loads((run_dir / "results.json").read_text())
+        final, rob = results["gps"]["final"], results["robustness"]
+        assert float(r["train_success_rate"]) == final["train_success_rate"]
+        assert float(r["heldout_success_rate"]) == final["heldout_success_rate"]
+        assert float(r["final_cost_mean"]) == final["cost_mean"]
+        assert float(r["nominal_cost"]) == rob["nominal_cost"]
+        assert r["gamma_star_censored"] in ("none", "left", "right")
+        star = rob["gamma_star"] if rob["gamma_star"] is not None else max(rob["gammas"])
+        assert float(r["gamma_star"]) == star
+        for key in ("train_success_rate_noisy", "heldout_success_rate_noisy"):
+            assert r[key] == ("" if final.get(key) is None else str(final[key]))
+        first = final["first_full_success_iteration"]
+        assert r["first_full_success_iteration"] == ("" if first is None else str(first))
+        assert r["error"] == ""
+
+    stats = json.loads((out / "study.json").read_text())
+    assert stats["experiment_names"] == ["peg_robust", "peg_robust_idg", "peg_bad_checkpoint"]
+    assert set(stats["experiments"]) == set(stats["experiment_names"])
+    bad = stats["experiments"]["peg_bad_checkpoint"]
+    assert (bad["n_done"], bad["n_failed"], bad["metrics"]) == (0, 2, {})
+    assert len(stats["failed"]) == 2
+    for name in ("peg_robust", "peg_robust_idg"):
+        e = stats["experiments"][name]
+        assert (e["n_runs"], e["n_done"], e["seeds"]) == (2, 2, [0, 1])
+        m = e["metrics"]["train_success_rate"]
+        values = [float(r["train_success_rate"]) for r in rows if r["experiment"] == name]
+        assert m["n"] == 2 and m["median"] == pytest.approx(sum(values) / 2)
+        assert m["q25"] <= m["median"] <= m["q75"] and m["ci_low"] <= m["median"] <= m["ci_high"]
+        g = e["metrics"]["gamma_star"]
+        assert g["scale"] == "log10" and g["n"] == 2
+        censored = [r["gamma_star_censored"] for r in rows if r["experiment"] == name]
+        assert g["n_censored"] == {"left": censored.count("left"), "right": censored.count("right")}
+        assert g["median_censored"] in ("none", "left", "right", "unknown")
+    (comp,) = stats["comparisons"]  # the failing experiment has no finished seed to pair
+    assert (comp["a"], comp["b"], comp["seeds"]) == ("peg_robust", "peg_robust_idg", [0, 1])
+    train = comp["metrics"]["train_success_rate"]
+    a = [float(r["train_success_rate"]) for r in rows if r["experiment"] == "peg_robust"]
+    b = [float(r["train_success_rate"]) for r in rows if r["experiment"] == "peg_robust_idg"]
+    assert train["differences"] == pytest.approx([y - x for x, y in zip(a, b)])
+    assert train["wilcoxon_p"] is not None and 0 <= train["wilcoxon_p"] <= 1
+    gstar = comp["metrics"]["gamma_star"]
+    assert gstar["n_pairs"] == 2 and len(gstar["differences_censored"]) == 2 and "n_tied_censored" in gstar
+
+    png = (out / "study.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(out / "tb"))
+    acc.Reload()
+    assert acc.Tags()["images"] == ["study/summary"]
+    text = reference["stdout"]
+    assert "peg_robust | 2/0/2 |" in text and "peg_bad_checkpoint | 0/2/2 |" in text
+    assert "peg_robust_idg - peg_robust: gamma_star median difference" in text
+    assert text.count("failed: peg_bad_checkpoint/seed") == 2
+
+
+def test_runs_log_their_hyperparameters(reference):
+    """Every run writes its hparams (experiment, seed, the --set fields) and final metrics into its
+    own event file; every scalar tag is documented."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run_dir = reference["out"] / "peg_robust_idg" / "seed1"
+    acc = EventAccumulator(str(run_dir / "tb"))
+    acc.Reload()
+    info = plugin_data_pb2.HParamsPluginData.FromString(
+        acc.SummaryMetadata("_hparams_/session_start_info").plugin_data.content).session_start_info
+    hp = info.hparams
+    assert hp["experiment"].string_value == "peg_robust_idg" and hp["seed"].number_value == 1
+    assert hp["task.T"].number_value == 20 and hp["gps.iterations"].number_value == 2
+    assert hp["robustness.gammas"].string_value == "(0.01, 100.0)"
+    assert json.loads((run_dir / "overrides.json").read_text())["keys"] == sorted(
+        SMALL[i].split("=")[0] for i in range(1, len(SMALL), 2))
+    scalars = acc.Tags()["scalars"]
+    for tag in ("hparams/train_success_rate", "hparams/log10_gamma_star", "hparams/gamma_star_censored",
+                "hparams/nominal_cost"):
+        assert tag in scalars, tag
+    assert all(tag_is_documented(t) for t in scalars)
+    results = json.loads((run_dir / "results.json").read_text())
+    (event,) = acc.Scalars("hparams/train_success_rate")
+    assert event.value == pytest.approx(results["gps"]["final"]["train_success_rate"])
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
+    """SIGKILL the study once its first run has finished and the second has a checkpoint; its
+    workers die with it; --resume keeps the first run, resumes the second from its checkpoint,
+    and the study equals the uninterrupted one."""
+    out = tmp_path / "study"
+    cmd = [sys.executable, "-m", "gps_idg.study", ROBUST, "--seeds", "0-1", "--jobs", "1", "--out", str(out),
+           "--quiet", *SMALL]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first, second = out / "peg_robust" / "seed0", out / "peg_robust" / "seed1"
+    deadline = time.monotonic() + 300
+    try:
+        while not (study.read_status(first).get("status") == "done" and (second / "checkpoint.pt").is_file()):
+            assert proc.poll() is None, "the study ended before it could be killed"
+            assert time.monotonic() < deadline, "timed out waiting for the first run"
+            time.sleep(0.02)
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert workers
+    deadline = time.monotonic() + 30
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers), "the study's workers outlive it"
+    assert study.read_status(second)["status"] == "running", "the second run was interrupted"
+    assert not (out / "study.csv").exists()
+    done_before = (first / "results.json").stat().st_mtime_ns
+
+    resumed = subprocess.run([*cmd, "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "(2 runs, 1 to run" in resumed.stdout
+    assert (first / "results.json").stat().st_mtime_ns == done_before, "a finished run is kept"
+    ref = reference["out"]
+    assert _rows(out / "study.csv") == _rows(ref / "study.csv", "peg_robust")
+    assert (second / "results.json").read_text() == (ref / "peg_robust" / "seed1" / "results.json").read_text()
+    ours = json.loads((out / "study.json").read_text())["experiments"]["peg_robust"]
+    assert ours == json.loads((ref / "study.json").read_text())["experiments"]["peg_robust"]
+
+
+def test_ray_backend_gives_the_same_study(reference, tmp_path):
+    """The same runs as Ray tasks on a real local instance (ray.init(num_cpus=2))."""
+    out = tmp_path / "ray_study"
+    proc = subprocess.run([sys.executable, "-m", "gps_idg.study", ROBUST, "--seeds", "0-1", "--jobs", "2",
+                           "--out", str(out), "--quiet", *SMALL, "--ray"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "on Ray at local" in proc.stdout
+    assert _rows(out / "study.csv") == _rows(reference["out"] / "study.csv", "peg_robust")
+    for seed in (0, 1):
+        run_dir = out / "peg_robust" / f"seed{seed}"
+        assert (run_dir / "results.json").read_text() == \
+            (reference["out"] / "peg_robust" / f"seed{seed}" / "results.json").read_text()
+
+
+def test_report_reaggregates_without_running(reference, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(reference["out"], copy)
+    for name in ("study.csv", "study.json", "study.png"):
+        (copy / name).unlink()
+    runs = {p: p.stat().st_mtime_ns for p in copy.glob("*/seed*/**/*") if p.is_file()}
+    assert study.main(["--report", "--out", str(copy)]) == 1, "the study holds failed runs"
+    assert "peg_robust | 2/0/2 |" in capsys.readouterr().out
+    assert (copy / "study.csv").read_text() == (reference["out"] / "study.csv").read_text()
+    assert json.loads((copy / "study.json").read_text()) == json.loads((reference["out"] / "study.json").read_text())
+    assert (copy / "study.png").is_file() and len(list((copy / "tb").glob("events.out.tfevents.*"))) == 1
+    assert {p: p.stat().st_mtime_ns for p in copy.glob("*/seed*/**/*") if p.is_file()} == runs, \
+        "--report runs nothing"
+
+
+def _exit_code(args: list[str]) -> int:
+    try:
+        return study.main(args)
+    except SystemExit as exit_:  # argparse's own errors
+        return int(exit_.code)
+
+
+def test_invalid_input_exits_2_with_one_line_before_writing(tmp_path, capsys):
+    proc = subprocess.run([sys.executable, "-m", "gps_idg.study", ROBUST, "--seeds", "3-1", "--out",
+                           str(tmp_path / "s")], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: --seeds: the range '3-1' runs backwards (A-B needs A <= B)"]
+    assert not (tmp_path / "s").exists()
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    (twin / "config.py").write_text(f"from gps_idg.config import load_experiment\nCONFIG = load_experiment({ROBUST!r})\n")
+    out = ["--out", str(tmp_path / "s")]
+    cases = [
+        ([str(tmp_path), "--seeds", "0", *out], "error: experiment: no config.py in"),
+        ([ROBUST, "--seeds", "0", "--set", "gps.kl_step=-1", *out], "error: peg_robust: gps.kl_step: must be > 0"),
+        ([ROBUST, "--seeds", "0", "--set", "gps.nope=1", *out], "error: peg_robust: gps.nope: unknown field"),
+        ([ROBUST, *out], "error: --seeds: required"),
+        ([ROBUST, str(twin), "--seeds", "0", *out], "error: experiment: two experiments are named 'peg_robust'"),
+        ([ROBUST, "--seeds", "0", "--jobs", "0", *out], "error: --jobs: must be >= 1"),
+        ([ROBUST, "--seeds", "0", *out, "--ray", "not an address"], "error: --ray:"),
+        ([ROBUST, "--seeds", "0", "--jobs", "x", *out], "error: argument --jobs: invalid int value"),
+        (["--report"], "error: --out:"),
+        (["--report", *out], "error: --report:"),
+    ]
+    for args, start in cases:
+        assert _exit_code(args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(start), (args, err)
+        assert not (tmp_path / "s").exists(), args
+
+
+def test_an_existing_study_is_not_overwritten(reference, capsys):
+    """Nor resumed with other --set values."""
+    before = (reference["out"] / "study_spec.json").read_text()
+    assert study.main([ROBUST, "--seeds", "0-1", "--out", str(reference["out"]), *SMALL]) == 2
+    assert "already holds a study; use --resume" in capsys.readouterr().err
+    assert study.main([ROBUST, "--seeds", "0-1", "--out", str(reference["out"]), "--resume",
+                       "--set", "task.T=30"]) == 2
+    assert "--set" in capsys.readouterr().err
+    assert (reference["out"] / "study_spec.json").read_text() == before
+
+
+def test_monitor_hparams_refuses_undocumented_metrics(tmp_path):
+    from gps_idg.monitor import Monitor
+
+    monitor = Monitor(tmp_path)
+    monitor.hparams({"experiment": "x", "seed": 1, "gammas": (0.1, 1.0), "none": None},
+                    {"hparams/train_success_rate": 0.5, "hparams/log10_gamma_star": None})
+    with pytest.raises(KeyError):
+        monitor.hparams({"experiment": "x"}, {"made/up": 1.0})
+    monitor.close()
+    assert list(tmp_path.glob("events.out.tfevents.*"))

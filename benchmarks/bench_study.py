@@ -47,6 +47,7 @@ SMALL = [
     "gps.sstep.iterations=150",
     "gps.dynamics.prior.max_clusters=4",
     "gps.policy_prior.gmm.max_clusters=4",
+    "gps.video_every=0",
     "robustness.gammas=(1e-2, 1e2)",
     "robustness.adversary.iterations=1",
     "robustness.adversary.num_samples=2",

@@ -84,6 +84,7 @@ def train_gps(config: ExperimentConfig, run_dir: Path, monitor: Any, resume: boo
         # reproduces an uninterrupted one bit for bit.
         gps.load_state_dict(checkpoint.load(ck_path)["gps"])
         checkpoint.atomic_write_json(run_dir / "results.json", results)
+        gps_video(config, gps, run_dir, monitor)
         postfix = {"cost": f"{record['cost_mean']:.4g}"}
         if "train_success" in record:
             postfix["success"] = f"{np.mean(record['train_success']):.2f}"
@@ -91,7 +92,39 @@ def train_gps(config: ExperimentConfig, run_dir: Path, monitor: Any, resume: boo
         bar.update(1)
     bar.close()
     results["gps"] = gps_results(gps)
+    finish_gps(config, gps, run_dir, monitor)
     return gps
+
+
+def gps_video(config: ExperimentConfig, gps: Any, run_dir: Path, monitor: Any) -> Path | None:
+    """After iteration i (gps.iteration_index = i + 1): with `gps.video_every` > 0, every
+    video_every iterations (i = 0, video_every, ...) and after the last, the policy's noiseless
+    rollout on the first training condition as videos/iteration_<i>.mp4 and the TensorBoard
+    video `gps/video` at step i (every second frame, tiny). Rendering touches no training state."""
+    every, i = config.gps.video_every, gps.iteration_index - 1
+    if every <= 0 or not (i % every == 0 or gps.iteration_index == config.gps.iterations):
+        return None
+    from gps_idg import media
+
+    frames, fps = media.policy_video(gps)
+    path = media.write_video(run_dir / "videos" / f"iteration_{i:03d}.mp4", frames, fps)
+    if monitor is not None:
+        monitor.video("gps/video", frames[::2], step=i, fps=fps / 2)
+        monitor.flush()
+    return path
+
+
+def finish_gps(config: ExperimentConfig, gps: Any, run_dir: Path, monitor: Any) -> None:
+    """The GPS stage's outputs for a person: the learning curve (learning_curve.png and the
+    TensorBoard figure `gps/learning_curve`) and, with a network policy, its exports policy.pt
+    and policy.ts (`gps_idg.export`, docs/evaluate.md)."""
+    from gps_idg import export, media
+
+    media.write_learning_curve(gps.history, run_dir / "learning_curve.png", monitor,
+                               title=f"{config.name} ({config.gps.algorithm})")
+    if gps.policy is not None:
+        export.write_policy(run_dir, gps.policy, config.task, experiment=config.name, seed=config.seed,
+                            iteration=gps.iteration_index, algorithm=config.gps.algorithm)
 
 
 def gps_results(gps: Any) -> dict:

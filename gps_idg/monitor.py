@@ -14,7 +14,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["TAGS", "Monitor", "tag_is_documented", "markdown_table"]
+__all__ = ["TAGS", "MEDIA_TAGS", "Monitor", "tag_is_documented", "media_tag_is_documented", "markdown_table",
+           "encode_gif"]
 
 TAGS: dict[str, str] = {
     # Local controllers (per GPS iteration, x-axis: iteration).
@@ -94,12 +95,26 @@ TAGS: dict[str, str] = {
 }
 
 
+MEDIA_TAGS: dict[str, str] = {
+    # Figures (IMAGES tab), written with `Monitor.figure`.
+    "gps/learning_curve": "the GPS stage's learning curve (learning_curve.png): sample and noiseless-policy cost, final distances, per iteration (step: iterations done)",
+    "robustness/chart": "the robustness chart of the gamma sweep (robustness.png)",
+    "trajopt/trajectories_goal_{m}": "iLQG / iDG trajectories to goal m (trajopt stage)",
+    "study/summary": "a study's figure (study.png), under STUDY_DIR/tb",
+    # Videos (animated GIFs in the IMAGES tab), written with `Monitor.video`.
+    "gps/video": "noiseless rollout of the policy (traj_opt: local controller) on the first training condition, every gps.video_every iterations and after the last (step: iteration)",
+    "trajopt/video_{g}": "rollout video of trajopt run g",
+}
+"""Figure and video tags (`Monitor.figure`, `Monitor.image`, `Monitor.video` refuse others)."""
+
+
 def _pattern(template: str) -> re.Pattern:
     regex = re.escape(template).replace(re.escape("{m}"), r"\d+").replace(re.escape("{g}"), r"[\w.+-]+")
     return re.compile(f"^{regex}$")
 
 
 _PATTERNS = [_pattern(t) for t in TAGS]
+_MEDIA_PATTERNS = [_pattern(t) for t in MEDIA_TAGS]
 
 
 def tag_is_documented(tag: str) -> bool:
@@ -107,10 +122,20 @@ def tag_is_documented(tag: str) -> bool:
     return any(p.match(tag) for p in _PATTERNS)
 
 
-def markdown_table() -> str:
-    """The tag table as markdown."""
+def media_tag_is_documented(tag: str) -> bool:
+    """Whether `tag` matches one of the documented figure / video patterns in `MEDIA_TAGS`."""
+    return any(p.match(tag) for p in _MEDIA_PATTERNS)
+
+
+def _check_media(tag: str) -> None:
+    if not media_tag_is_documented(tag):
+        raise KeyError(f"undocumented TensorBoard figure/video tag {tag!r}: add it to gps_idg.monitor.MEDIA_TAGS")
+
+
+def markdown_table(tags: Mapping[str, str] | None = None) -> str:
+    """The tag table (`TAGS`, or the given one) as markdown."""
     rows = ["| tag | meaning |", "|---|---|"]
-    rows += [f"| `{tag}` | {meaning} |" for tag, meaning in TAGS.items()]
+    rows += [f"| `{tag}` | {meaning} |" for tag, meaning in (TAGS if tags is None else tags).items()]
     return "\n".join(rows)
 
 
@@ -174,24 +199,28 @@ class Monitor:
             self._writer.add_text(tag, text, step)
 
     def figure(self, tag: str, figure: Any, step: int = 0) -> None:
+        _check_media(tag)
         if self._writer is not None:
             self._writer.add_figure(tag, figure, step, close=False)
 
     def image(self, tag: str, image: np.ndarray, step: int = 0) -> None:
         """An RGB uint8 image [H, W, 3]."""
+        _check_media(tag)
         if self._writer is not None:
             self._writer.add_image(tag, image, step, dataformats="HWC")
 
-    def video(self, tag: str, frames: np.ndarray, step: int = 0, fps: int = 20) -> None:
-        """Frames uint8 [F, H, W, 3] (needs moviepy for TensorBoard video; skipped without it)."""
+    def video(self, tag: str, frames: np.ndarray, step: int = 0, fps: float = 20) -> None:
+        """Frames uint8 [F, H, W, 3] as an animated GIF image summary (what TensorBoard's
+        `add_video` writes, encoded here with imageio / Pillow instead of moviepy)."""
+        _check_media(tag)
         if self._writer is None:
             return
-        try:
-            import moviepy  # noqa: F401
-        except ImportError:
-            return
-        video = np.transpose(frames, (0, 3, 1, 2))[None]
-        self._writer.add_video(tag, video, step, fps=fps)
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        frames = np.asarray(frames, dtype=np.uint8)
+        _, h, w, c = frames.shape
+        image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=encode_gif(frames, fps))
+        self._writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 
     def flush(self) -> None:
         if self._writer is not None:
@@ -203,10 +232,20 @@ class Monitor:
             self._writer = None
 
 
+def encode_gif(frames: np.ndarray, fps: float) -> bytes:
+    """An endlessly looping animated GIF of frames uint8 [F, H, W, 3]."""
+    import imageio.v3 as iio
+
+    return iio.imwrite("<bytes>", np.asarray(frames, dtype=np.uint8), extension=".gif",
+                       duration=1000.0 / float(fps), loop=0)
+
+
 def _write_docs() -> None:
     print("# TensorBoard tags\n")
     print("Written by `gps_idg.monitor.Monitor`; `{m}` is a condition index, `{g}` a run label.\n")
     print(markdown_table())
+    print("\nFigures and videos (IMAGES tab; videos are animated GIFs):\n")
+    print(markdown_table(MEDIA_TAGS))
 
 
 if __name__ == "__main__":

@@ -263,3 +263,28 @@ def test_noisy_rate_equals_noiseless_success_without_noise():
     gps.config = GPSConfig(algorithm="traj_opt", eval_noisy_rollouts=3, dynamics=DynamicsConfig(prior=None))
     noisy = gps.evaluate()
     assert noisy["train_final_distance"].tolist() == out["train_final_distance"].tolist()
+
+
+def test_sstep_data_options_add_states(monkeypatch):
+    """`sstep_buffer` keeps the last iterations' sample states, `sstep_policy_states` the
+    network's evaluation-rollout states; the S-step regresses on all of them."""
+    from gps_idg.policies.neural import GaussianMLPPolicy
+
+    seen = []
+    real = GaussianMLPPolicy.fit
+
+    def spy(self, obs, mu, prc, *args, **kwargs):
+        seen.append(obs.shape[:3])
+        return real(self, obs, mu, prc, *args, **kwargs)
+
+    monkeypatch.setattr(GaussianMLPPolicy, "fit", spy)
+    task = TaskConfig(T=20, train_conditions=(0, 1), heldout_conditions=())
+    gps = GPS(GPSConfig(algorithm="mdgps", sstep_buffer=2, sstep_policy_states=True, **SMALL), task, seed=0)
+    for _ in range(3):
+        gps.iteration()
+    N, R = SMALL["num_samples"], 1 + SMALL["eval_noisy_rollouts"]
+    # iteration 0: initial S-step on N, final S-step on N; iteration 1: N + N (buffer) + R
+    # (policy states); iteration 2 the same
+    assert seen == [(2, N, 20), (2, N, 20), (2, 2 * N + R, 20), (2, 2 * N + R, 20)]
+    assert gps.policy_states.shape == (2, R, 20, gps.dX)
+    assert len(gps.sstep_states) == 1

@@ -30,22 +30,12 @@ from gps_idg.algorithms.robustness import (
     tradeoff_area,
 )
 from gps_idg.config import ConfigError
+from ci_settings import CI_GPS, CI_SWEEP, sets
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SMALL = [
-    "--set", "task.T=20",
-    "--set", "task.heldout_conditions=()",
-    "--set", "gps.iterations=2",
-    "--set", "gps.num_samples=3",
-    "--set", "gps.sstep.iterations=150",
-    "--set", "gps.dynamics.prior.max_clusters=4",
-    "--set", "gps.policy_prior.gmm.max_clusters=4",
-    "--set", "robustness.gammas=(1e-4, 1.0, 1e4)",
-    "--set", "robustness.adversary.iterations=2",
-    "--set", "robustness.adversary.num_samples=3",
-    "--set", "robustness.adversary.dynamics.prior.max_clusters=4",
-]
+SMALL = sets(CI_GPS, CI_SWEEP, {"task.heldout_conditions": (), "robustness.gammas": (1e-4, 1.0, 1e4),
+                         "robustness.adversary.iterations": 2, "robustness.adversary.num_samples": 3})
 
 FLOOR = -10.0  # the cost floor of the synthetic results below
 

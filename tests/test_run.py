@@ -13,19 +13,12 @@ import pytest
 from gps_idg import checkpoint, run
 from gps_idg.algorithms.gps import GPS
 from gps_idg.monitor import tag_is_documented
+from ci_settings import CI_GPS, sets
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # A CI-sized peg MDGPS run of the real experiment config: few iterations, short horizon.
-SMALL = [
-    "--set", "task.T=20",
-    "--set", "task.heldout_conditions=(4,)",
-    "--set", "gps.iterations=2",
-    "--set", "gps.num_samples=3",
-    "--set", "gps.sstep.iterations=150",
-    "--set", "gps.dynamics.prior.max_clusters=4",
-    "--set", "gps.policy_prior.gmm.max_clusters=4",
-]
+SMALL = sets(CI_GPS)
 
 
 def _run(args: list[str]) -> int:

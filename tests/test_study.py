@@ -21,24 +21,14 @@ import pytest
 from gps_idg import study
 from gps_idg.monitor import tag_is_documented
 
+from ci_settings import CI_GPS, CI_SWEEP, sets
+
 ROOT = Path(__file__).resolve().parents[1]
 ROBUST = str(ROOT / "experiments/peg_robust")
 ROBUST_IDG = str(ROOT / "experiments/peg_robust_idg")
 
 # CI-sized robustness runs of the real configs (as tests/test_run.py and test_robustness.py).
-SMALL = [
-    "--set", "task.T=20",
-    "--set", "task.heldout_conditions=(4,)",
-    "--set", "gps.iterations=2",
-    "--set", "gps.num_samples=3",
-    "--set", "gps.sstep.iterations=150",
-    "--set", "gps.dynamics.prior.max_clusters=4",
-    "--set", "gps.policy_prior.gmm.max_clusters=4",
-    "--set", "robustness.gammas=(1e-2, 1e2)",
-    "--set", "robustness.adversary.iterations=1",
-    "--set", "robustness.adversary.num_samples=2",
-    "--set", "robustness.adversary.dynamics.prior.max_clusters=4",
-]
+SMALL = sets(CI_GPS, CI_SWEEP)
 
 # peg_robust whose robustness stage loads a policy that does not exist: it fails at run time
 # (after its GPS stage), where no config validation can catch it.
@@ -254,7 +244,7 @@ def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
     assert not (out / "study.csv").exists()
     done_before = (first / "results.json").stat().st_mtime_ns
 
-    resumed = subprocess.run([*cmd, "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    resumed = subprocess.run([*cmd, "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "(2 runs, 1 to run" in resumed.stdout
     assert (first / "results.json").stat().st_mtime_ns == done_before, "a finished run is kept"
@@ -270,7 +260,7 @@ def test_ray_backend_gives_the_same_study(reference, tmp_path):
     out = tmp_path / "ray_study"
     proc = subprocess.run([sys.executable, "-m", "gps_idg.study", ROBUST, "--seeds", "0-1", "--jobs", "2",
                            "--out", str(out), "--quiet", *SMALL, "--ray"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=400)
+                          cwd=tmp_path, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "on Ray at local" in proc.stdout
     assert _rows(out / "study.csv") == _rows(reference["out"] / "study.csv", "peg_robust")

@@ -14,25 +14,17 @@ from gps_idg import envs, run
 from gps_idg.algorithms import costs
 from gps_idg.config import load_experiment
 from gps_idg.tasks import AppliedControlCost, NavigationCostConfig, TaskConfig, build_cost
+from ci_settings import CI_SWEEP, sets
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # The real configs with a short horizon (the goals stay 2.1 m away: the base covers them in
 # about 2 s at full torque), few iterations, a short S-step and small mixtures.
-SMALL_GPS = [
-    "--set", "task.T=40",
-    "--set", "gps.iterations=4",
-    "--set", "gps.num_samples=3",
-    "--set", "gps.sstep.iterations=300",
-    "--set", "gps.dynamics.prior.max_clusters=4",
-    "--set", "gps.policy_prior.gmm.max_clusters=4",
-]
-SMALL_SWEEP = [
-    "--set", "robustness.gammas=(0.01, 1e3)",
-    "--set", "robustness.adversary.iterations=2",
-    "--set", "robustness.adversary.num_samples=3",
-    "--set", "robustness.adversary.dynamics.prior.max_clusters=4",
-]
+SMALL_GPS = sets({"task.T": 40, "gps.iterations": 4, "gps.num_samples": 3, "gps.sstep.iterations": 300,
+                  "gps.dynamics.prior.max_clusters": 4, "gps.policy_prior.gmm.max_clusters": 4,
+                  "gps.video_every": 0})
+SMALL_SWEEP = sets(CI_SWEEP, {"robustness.gammas": (0.01, 1e3), "robustness.adversary.iterations": 2,
+                     "robustness.adversary.num_samples": 3})
 
 
 def _run(experiment: str, out: Path, *extra: str) -> dict:

@@ -1,6 +1,6 @@
 """Peg insertion with mirror-descent GPS: the protagonist of the brittleness test.
 
-Settings of the original GPS peg experiment (shared/reference/peg_insertion.md): 4 training
+Settings of the original GPS peg experiment (docs/sources.md): 4 training
 conditions (base offsets +-0.08 m), 12 iterations, 5 samples per condition, a 40-component
 dynamics prior, a 42x42 ReLU network trained for 4000 steps per iteration.
 """

@@ -210,6 +210,10 @@ class GPSConfig:
     changes no training draw). Their success rate is reported next to the noiseless success."""
     guard: GuardConfig = GuardConfig()
     """The guarded step: rejecting a condition whose new samples diverge."""
+    sstep_policy_states: bool = False
+    """mdgps: the S-step also trains at the states of the network's own evaluation rollouts of
+    the previous iteration (noiseless and noisy), with the local controllers' actions there as
+    targets (DAgger-style: the network learns what to do where it actually goes)."""
     sstep_buffer: int = 1
     """mdgps: the S-step trains on the samples of the last this many iterations (the current
     local controllers' actions at their states); 1: this iteration's samples only."""
@@ -219,6 +223,10 @@ class GPSConfig:
     False: off-policy, the local controllers' rollouts (the peg default)."""
     game: GameConfig = GameConfig()
     """The adversary of the game C-step (mdgps_idg only)."""
+    video_every: int = 4
+    """Render the noiseless rollout of the policy (traj_opt: the local controller) on the first
+    training condition every this many iterations and after the last, to TensorBoard
+    (`gps/video`) and the run directory (`videos/iteration_<i>.mp4`); 0: no videos."""
 
     def __post_init__(self) -> None:
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
@@ -227,6 +235,7 @@ class GPSConfig:
         require(self.init_eta > 0, "init_eta", f"must be > 0, got {self.init_eta}")
         require(self.evaluate_every >= 1, "evaluate_every", f"must be >= 1, got {self.evaluate_every}")
         require(self.sstep_buffer >= 1, "sstep_buffer", f"must be >= 1, got {self.sstep_buffer}")
+        require(self.video_every >= 0, "video_every", f"must be >= 0, got {self.video_every}")
         require(self.eval_noisy_rollouts >= 0, "eval_noisy_rollouts",
                 f"must be >= 0, got {self.eval_noisy_rollouts}")
         require(not self.sample_on_policy or self.algorithm != "traj_opt", "sample_on_policy",
@@ -726,6 +735,9 @@ class GPS:
         self.history: list[dict] = []
         self.cost_floor = np.array([_cost_floor(fn, self.T) for fn in self.costs])
         """[M] lower bound of each condition's total cost (NaN where the cost has none)."""
+        self.policy_states: np.ndarray | None = None
+        """States [M, R, T, dX] of the network's last evaluation rollouts on the training
+        conditions (`sstep_policy_states`)."""
         self.sstep_states: list[np.ndarray] = []
         """States [M, N, T, dX] of the previous iterations' samples the S-step also trains on."""
         self.accepted: dict[str, Any] | None = None
@@ -783,6 +795,8 @@ class GPS:
             self.sstep_states = (past + [X])[-max(keep, 1):] if keep else []
         if past:
             X = np.concatenate(past + [X], axis=1)
+        if self.config.sstep_policy_states and self.policy_states is not None:
+            X = np.concatenate([X, self.policy_states], axis=1)
         mu, prc = self._targets(X)
         seed = int(self.rng.integers(2**31))
         res = self.policy.fit(self.observation(X), mu, prc, seed=seed, config=cfg)
@@ -810,7 +824,8 @@ class GPS:
             controller = self.local.controllers
         else:
             controller = self.network_controller(self.observation)
-        out.update(self._evaluate_on("train", self.envs, self.costs, controller, rng))
+        out.update(self._evaluate_on("train", self.envs, self.costs, controller, rng,
+                                     keep_states=self.policy is not None))
         if self.policy is not None:  # the teachers, to compare with the network
             local = sampling.sample_noiseless(self.envs, self.local.controllers)
             lm = _metrics(self.envs, local)
@@ -820,8 +835,10 @@ class GPS:
                                          self.network_controller(self.heldout_observation), rng))
         return out
 
-    def _evaluate_on(self, prefix: str, envs, cost_fns, controller, rng) -> dict[str, Any]:
+    def _evaluate_on(self, prefix: str, envs, cost_fns, controller, rng,
+                     keep_states: bool = False) -> dict[str, Any]:
         clean = sampling.sample_noiseless(envs, controller)
+        states = [clean.X]
         metrics = _metrics(envs, clean)
         out = {f"{prefix}_success": metrics["success"],
                f"{prefix}_final_distance": metrics["distance"],
@@ -830,6 +847,10 @@ class GPS:
         if n:
             noisy = sampling.sample(envs, controller, n, rng, self.config.noise)
             out[f"{prefix}_success_noisy"] = rollout_metrics(envs, noisy)["success"].mean(axis=1)
+            states.append(noisy.X)
+        if keep_states:
+            X = np.concatenate(states, axis=1)
+            self.policy_states = X if np.all(np.isfinite(X)) else None
         return out
 
     # ---------------------------------------------------------------- the guarded step
@@ -1018,6 +1039,7 @@ class GPS:
             "history": self.history,
             "accepted": None if self.accepted is None else _accepted_state(self.accepted),
             "sstep_states": list(self.sstep_states),
+            "policy_states": self.policy_states,
         }
         if self.adversary is not None:
             state["adversary"] = _policy_state(self.adversary)
@@ -1035,6 +1057,7 @@ class GPS:
         self.history = list(state["history"])
         self.accepted = None if state["accepted"] is None else _accepted_from(state["accepted"])
         self.sstep_states = list(state["sstep_states"])
+        self.policy_states = state["policy_states"]
         if "adversary" in state:
             self.adversary = _policy_from(state["adversary"])
         if self.policy is not None:

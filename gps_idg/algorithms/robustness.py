@@ -450,8 +450,13 @@ def _run_gamma(payload: dict) -> dict:
         result = adversary.run()
         evaluation = _evaluate(payload, envs, cost_fns, act, adversary.best_adversary())
     evaluation.pop("eval_success")  # the noiseless rollout again: `success` holds it
+    best = adversary.best_controllers
     return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()}, **evaluation,
-            "history": adversary.history}
+            "history": adversary.history,
+            # The best adversary per training condition (`Adversary.best_adversary`: v = clip(Kv x
+            # + kv, -bound, bound)), kept in robustness_partial.pt for `gps_idg.evaluate`.
+            "adversary": {"K": np.array(best.K), "k": np.array(best.k),
+                          "bound": None if adversary.bound is None else np.array(adversary.bound)}}
 
 
 def _nominal(payload: dict) -> dict:

@@ -64,6 +64,8 @@ class GpsTask(control.Task, abc.ABC):
     dV: int
     state_dim: int
     default_camera: str | int = -1
+    video_camera: str | int | None = None
+    """Camera of rollout videos (`gps_idg.media`); None: `default_camera`."""
 
     def __init__(self, p0: np.ndarray, *, init_noise: float = 0.0, seed: int | None = None):
         self._p0 = np.array(p0, dtype=np.float64)
@@ -413,6 +415,12 @@ class GpsEnvironment(control.Environment):
         """uint8 [height, width, 3] camera frame of the current state (MUJOCO_GL=egl headless)."""
         camera = self._task.default_camera if camera_id is None else camera_id
         return self._physics.render(height=height, width=width, camera_id=camera)
+
+    @property
+    def video_camera(self) -> str | int:
+        """The camera rollout videos use: one that frames the robot and the goal."""
+        cam = self._task.video_camera
+        return self._task.default_camera if cam is None else cam
 
 
 def observation_from_state(x: np.ndarray, parts: tuple[tuple[str, int], ...]

@@ -241,6 +241,7 @@ class Youbot(base.GpsTask):
     dV = 4
     state_dim = 6
     default_camera = 'overhead'
+    video_camera = 'track'
 
     def __init__(self, goal, *, init_noise: float = 0.0, seed: int | None = None):
         super().__init__(np.zeros(6), init_noise=init_noise, seed=seed)

@@ -74,6 +74,9 @@
       <inertial pos="0 0 0" mass="47.92" diaginertia="2 2 3.735"/>
       <site name="base_frame" size="0.02" rgba="0.9 0.2 0.2 1"/>
       <camera name="chase" mode="track" pos="-1.6 0 1.0" xyaxes="0 -1 0 0.5 0 0.87"/>
+      <!-- Videos: follows the base's centre of mass from behind-right and above (fixed world
+           orientation), wide enough to keep a goal up to about 2 m away in the frame. -->
+      <camera name="track" mode="trackcom" pos="0 -2.0 2.4" xyaxes="1 0 0 0 0.768 0.64" fovy="60"/>
       <geom name="chassis" type="box" pos="0 0 0.045" size="0.27 0.115 0.045" rgba="0.95 0.55 0.1 1"/>
       <geom name="deck" type="box" pos="0 0 0.095" size="0.25 0.1 0.005" rgba="0.15 0.15 0.17 1"/>
 

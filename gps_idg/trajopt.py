@@ -153,7 +153,7 @@ class TrajOptStageConfig:
     """Frames per second of the videos."""
     video_stride: int = 2
     """Render every video_stride-th control step (stride 2 at fps 5 is real time)."""
-    video_size: tuple[int, int] = (120, 160)
+    video_size: tuple[int, int] = (240, 320)
     """Frame (height, width) in pixels."""
 
     def __post_init__(self) -> None:
@@ -660,7 +660,7 @@ def _frames(env: Any, xs: np.ndarray, cfg: TrajOptStageConfig) -> np.ndarray:
     out = []
     for t in idx:
         env.set_state(xs[t])
-        out.append(env.render(height=h, width=w))
+        out.append(env.render(height=h, width=w, camera_id=env.video_camera))  # youBot: tracked
     return np.stack(out)
 
 

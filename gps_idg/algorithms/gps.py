@@ -564,12 +564,13 @@ class LocalControllers:
         self.controllers = _policy_from(state["controllers"])
         for model, s in zip(self.models, state["models"]):
             _load_model_state(model, s)
-        self.eta, self.step_mult, self.hold = state["eta"], state["step_mult"], state["hold"]
+        self.eta, self.step_mult = state["eta"], state["step_mult"]
+        self.hold = state.get("hold", np.zeros(self.M, dtype=bool))
         self.dynamics = None if state["dynamics"] is None else LinearGaussianDynamics(**state["dynamics"])
         p = state["previous"]
         self.previous = None if p is None else _Previous(
             _policy_from(p["reference"]), LinearGaussianDynamics(**p["dynamics"]), p["Cm"], p["cv"], p["cc"],
-            None if p["stepped"] is None else _policy_from(p["stepped"]))
+            None if p.get("stepped") is None else _policy_from(p["stepped"]))
 
 
 def step_improvements(previous: _Previous, reference: LinearGaussianPolicy,
@@ -1055,9 +1056,10 @@ class GPS:
         _set_rng_state(self.rng, state["rng"])
         self.local.load_state_dict(state["local"])
         self.history = list(state["history"])
-        self.accepted = None if state["accepted"] is None else _accepted_from(state["accepted"])
-        self.sstep_states = list(state["sstep_states"])
-        self.policy_states = state["policy_states"]
+        # (.get: checkpoints written before the guarded step and the S-step options)
+        self.accepted = None if state.get("accepted") is None else _accepted_from(state["accepted"])
+        self.sstep_states = list(state.get("sstep_states", []))
+        self.policy_states = state.get("policy_states")
         if "adversary" in state:
             self.adversary = _policy_from(state["adversary"])
         if self.policy is not None:

@@ -208,8 +208,8 @@ class CostTerm(abc.ABC):
 
     def minimum(self) -> float:
         """The infimum of the stage cost over all (x, u), the same at every step: the floor of a
-        cost ratio (docs/robustness.md). Terms that are not bounded below raise."""
-        raise NotImplementedError(f"{type(self).__name__} has no known lower bound")
+        cost ratio (docs/robustness.md). Terms with no known lower bound raise ValueError."""
+        raise ValueError(f"{type(self).__name__} has no known lower bound")
 
 
 def _nonnegative_weights(w: np.ndarray | float, name: str, value: float) -> float:

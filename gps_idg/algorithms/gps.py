@@ -1093,7 +1093,7 @@ def _cost_floor(cost_fn: Any, T: int) -> float:
     """The lower bound of a task cost over a whole episode, NaN where it is not known."""
     try:
         return float(cost_fn.minimum(T))
-    except (NotImplementedError, ValueError, AttributeError):
+    except (ValueError, AttributeError):
         return float("nan")
 
 

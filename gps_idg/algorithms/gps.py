@@ -1097,14 +1097,18 @@ def _cost_floor(cost_fn: Any, T: int) -> float:
         return float("nan")
 
 
-def rollout_metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
-    """Task metrics of every rollout: distance [M, N] and success [M, N]."""
-    X_all = samples.X_all
+def state_metrics(envs: Sequence[Any], X_all: np.ndarray) -> dict[str, np.ndarray]:
+    """Task metrics of trajectories X_all [M, N, T + 1, dX]: distance [M, N], success [M, N]."""
     out = [env.metrics(X_all[m]) for m, env in enumerate(envs)]
     return {
         "distance": np.stack([np.asarray(o["distance"], dtype=float).reshape(-1) for o in out]),
         "success": np.stack([np.asarray(o["success"], dtype=bool).reshape(-1) for o in out]),
     }
+
+
+def rollout_metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
+    """Task metrics of every rollout: distance [M, N] and success [M, N]."""
+    return state_metrics(envs, samples.X_all)
 
 
 def _merge_samples(mask: np.ndarray, a: sampling.Samples, b: sampling.Samples) -> sampling.Samples:
@@ -1121,12 +1125,7 @@ def _merge_samples(mask: np.ndarray, a: sampling.Samples, b: sampling.Samples) -
 
 def _metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
     """Task metrics of the first rollout of each condition: distance [M] and success [M]."""
-    X_all = samples.X_all
-    out = [env.metrics(X_all[m, 0]) for m, env in enumerate(envs)]
-    return {
-        "distance": np.array([float(o["distance"]) for o in out]),
-        "success": np.array([bool(o["success"]) for o in out]),
-    }
+    return {k: v[:, 0] for k, v in state_metrics(envs, samples.X_all[:, :1]).items()}
 
 
 def _jsonable(value: Any) -> Any:

@@ -362,6 +362,7 @@ def evaluate_rollouts(envs: Sequence[Any], cost_fns: Sequence[Any], policy_act: 
     ``eval_cost`` and ``eval_final_distance``, and the noiseless rollout's ``eval_success``.
     """
     from gps_idg import sampling
+    from gps_idg.algorithms.gps import state_metrics
 
     parts = [sampling.sample_noiseless(envs, policy_act, adversary=adversary_act)]
     if rollouts > 0:
@@ -376,9 +377,8 @@ def evaluate_rollouts(envs: Sequence[Any], cost_fns: Sequence[Any], policy_act: 
     X_all = np.concatenate([p.X_all for p in parts], axis=1)  # [M, 1 + rollouts, T + 1, dX]
     U = np.concatenate([p.U for p in parts], axis=1)
     cost = np.stack([fn.total(X_all[m], U[m]) for m, fn in enumerate(cost_fns)])  # [M, N]
-    metrics = [env.metrics(X_all[m]) for m, env in enumerate(envs)]
-    success = np.stack([np.asarray(o["success"], dtype=bool) for o in metrics])  # [M, N]
-    distance = np.stack([np.asarray(o["distance"], dtype=float) for o in metrics])
+    metrics = state_metrics(envs, X_all)
+    success, distance = metrics["success"], metrics["distance"]  # [M, N]
     return {"success_rate": success.mean(1).tolist(), "eval_cost": cost.mean(1).tolist(),
             "eval_final_distance": distance.mean(1).tolist(), "eval_success": success[:, 0].tolist()}
 

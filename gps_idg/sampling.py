@@ -94,6 +94,13 @@ class Samples:
         return np.concatenate([self.X, self.X_final[:, :, None, :]], axis=2)
 
     @property
+    def clipped_share(self) -> np.ndarray:
+        """[M] share of each condition's (sample, step) pairs whose command was clamped."""
+        if self.clipped is None:
+            return np.zeros(self.M)
+        return self.clipped.reshape(self.M, -1).mean(axis=1)
+
+    @property
     def M(self) -> int:
         """Number of conditions."""
         return self.X.shape[0]

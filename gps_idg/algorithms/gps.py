@@ -142,8 +142,7 @@ def diverged(samples: sampling.Samples, cost: np.ndarray, prediction_error: np.n
     M = samples.M
     reasons = [""] * M
     finite = np.isfinite(samples.X_all).all(axis=(1, 2, 3)) & np.isfinite(samples.U).all(axis=(1, 2, 3))
-    clipped = (np.zeros((M,)) if samples.clipped is None
-               else samples.clipped.reshape(M, -1).mean(axis=1))
+    clipped = samples.clipped_share
     floor = np.full(M, np.nan) if floor is None else np.asarray(floor, dtype=float)
     with np.errstate(all="ignore"):
         cost_limit = np.where(
@@ -902,8 +901,7 @@ class GPS:
         W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
         with np.errstate(all="ignore"):
             raw_cost = self.total_cost(self.costs, samples).mean(axis=1)
-        clipped_share = (np.zeros(self.M) if samples.clipped is None
-                         else samples.clipped.reshape(self.M, -1).mean(axis=1))
+        clipped_share = samples.clipped_share
         samples, rejected, reasons = self._guard(samples, W, raw_cost, sampled_from)
         if rejected.any():
             W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U

@@ -78,7 +78,12 @@ def load(path: str | Path) -> Any:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Atomically write a text file."""
-    _atomic_replace(Path(path), lambda handle: handle.write(text.encode("utf-8")))
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Atomically write a binary file (an image, say)."""
+    _atomic_replace(Path(path), lambda handle: handle.write(data))
 
 
 def atomic_write_json(path: str | Path, data: Any) -> None:

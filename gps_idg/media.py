@@ -113,16 +113,30 @@ def learning_curve(history: Sequence[dict], title: str = "") -> Any:
     return fig
 
 
+def save_figure(fig: Any, path: str | Path, monitor: Any = None, tag: str | None = None, step: int = 0,
+                dpi: int = 110, close: bool = True) -> Path:
+    """Write `fig` to the PNG file `path` (atomically) and, with a monitor, the same PNG as the
+    TensorBoard image `tag`: the figure is drawn once (drawing, not encoding, is what costs:
+    a second render for TensorBoard's `add_figure` doubled the time a run spent on figures)."""
+    import io
+
+    from gps_idg import checkpoint
+
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=dpi)
+    if close:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    path = Path(path)
+    checkpoint.atomic_write_bytes(path, png.getvalue())
+    if monitor is not None and tag is not None:
+        monitor.png(tag, png.getvalue(), step)
+        monitor.flush()
+    return path
+
+
 def write_learning_curve(history: Sequence[dict], path: str | Path, monitor: Any = None,
                          title: str = "") -> Path:
     """Save `learning_curve` as a PNG and, with a monitor, as the figure `gps/learning_curve`."""
-    import matplotlib.pyplot as plt
-
-    fig = learning_curve(history, title)
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    if monitor is not None:
-        monitor.figure("gps/learning_curve", fig, step=len(history))
-        monitor.flush()
-    plt.close(fig)
-    return path
+    return save_figure(learning_curve(history, title), path, monitor, "gps/learning_curve", step=len(history))

@@ -209,6 +209,20 @@ class Monitor:
         if self._writer is not None:
             self._writer.add_image(tag, image, step, dataformats="HWC")
 
+    def png(self, tag: str, data: bytes, step: int = 0) -> None:
+        """An already encoded PNG image (e.g. a figure saved once for a file and for TensorBoard)."""
+        _check_media(tag)
+        if self._writer is None:
+            return
+        if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            raise ValueError(f"{tag}: not a PNG image")
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}[data[25]]  # the IHDR colour type
+        image = Summary.Image(height=height, width=width, colorspace=channels, encoded_image_string=data)
+        self._writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+
     def video(self, tag: str, frames: np.ndarray, step: int = 0, fps: float = 20) -> None:
         """Frames uint8 [F, H, W, 3] as an animated GIF image summary (what TensorBoard's
         `add_video` writes, encoded here with imageio / Pillow instead of moviepy)."""

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import io
 import json
 import os
@@ -417,9 +418,17 @@ def _failed_status(task: RunTask, err: BaseException) -> dict:
     return status
 
 
-def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Callable) -> None:
+def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Callable,
+               final: Callable | None = None):
+    """Run `tasks` on local spawn workers; then `final()` on one of them (None if no `final`).
+
+    `final` (the study's aggregation) runs in a worker because the workers have already imported
+    torch, scipy and matplotlib: done in this process it would pay those imports again, seconds
+    that `--jobs` cannot shorten. If the pool broke (a worker died), it runs here instead.
+    """
     import concurrent.futures as cf
     import multiprocessing
+    from concurrent.futures.process import BrokenProcessPool
 
     ctx = multiprocessing.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx,
@@ -436,6 +445,12 @@ def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Call
                     status = _failed_status(futures[fut], err)
                 on_done(futures[fut], status)
             on_poll()
+        result = None
+        if final is not None:
+            try:
+                result = pool.submit(final).result()
+            except BrokenProcessPool:
+                result = final()
     except BaseException:  # interrupted: stop the runs now (--resume continues them)
         procs = list((getattr(pool, "_processes", None) or {}).values())
         for proc in procs:
@@ -445,6 +460,7 @@ def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Call
             proc.join(timeout=10)
         raise
     pool.shutdown(wait=True)
+    return result
 
 
 def _run_ray(tasks: list[RunTask], jobs: int, address: str, on_done: Callable, on_poll: Callable) -> None:
@@ -478,8 +494,10 @@ def _run_ray(tasks: list[RunTask], jobs: int, address: str, on_done: Callable, o
         ray.shutdown()
 
 
-def execute(tasks: list[RunTask], total: int, jobs: int, ray_address: str | None, progress: bool) -> None:
-    """Run `tasks` with a progress bar over the study's runs (and the running runs' stages)."""
+def execute(tasks: list[RunTask], total: int, jobs: int, ray_address: str | None, progress: bool,
+            final: Callable | None = None):
+    """Run `tasks` with a progress bar over the study's runs (and the running runs' stages), then
+    `final()` (locally: in a worker process, see `_run_local`); returns what `final` returned."""
     from tqdm.auto import tqdm
 
     bar = tqdm(total=total, initial=total - len(tasks), desc="study", unit="run", disable=not progress,
@@ -502,11 +520,11 @@ def execute(tasks: list[RunTask], total: int, jobs: int, ray_address: str | None
 
     try:
         if ray_address is None:
-            _run_local(tasks, jobs, on_done, on_poll)
-        else:
-            _run_ray(tasks, jobs, ray_address, on_done, on_poll)
+            return _run_local(tasks, jobs, on_done, on_poll, final)
+        _run_ray(tasks, jobs, ray_address, on_done, on_poll)
     finally:
         bar.close()
+    return final() if final is not None else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -790,6 +808,7 @@ def plot_study(records: list[dict], names: list[str], stats: dict | None = None)
 def write_outputs(out: Path) -> tuple[list[dict], dict]:
     """study.csv, study.json, study.png and tb/ of the study in `out`; returns (records, aggregates)."""
     from gps_idg import checkpoint
+    from gps_idg.media import save_figure
     from gps_idg.monitor import Monitor
 
     records, spec = collect(out)
@@ -798,16 +817,12 @@ def write_outputs(out: Path) -> tuple[list[dict], dict]:
     checkpoint.atomic_write_json(out / "study.json", stats)
     names = [e["name"] for e in spec["experiments"]]
     fig = plot_study(records, names, stats)
-    fig.savefig(out / "study.png", dpi=110)
     tb = out / "tb"
     for old in tb.glob("events.out.tfevents.*"):
         old.unlink()  # the figures of an earlier report
     monitor = Monitor(tb)
-    monitor.figure("study/summary", fig)
+    save_figure(fig, out / "study.png", monitor, "study/summary")  # drawn once, for the file and TB
     monitor.close()
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     return records, stats
 
 
@@ -859,6 +874,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    tasks: list[RunTask] = []
     if not args.report:
         if args.ray is not None:
             try:
@@ -874,11 +890,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"study directory: {plan.out} ({plan.total} runs, {len(tasks)} to run{where})", flush=True)
         if tasks:
             try:
-                execute(tasks, plan.total, jobs, args.ray, progress=not args.quiet)
+                records, stats = execute(tasks, plan.total, jobs, args.ray, progress=not args.quiet,
+                                         final=functools.partial(write_outputs, plan.out))
             except KeyboardInterrupt:
                 print(f"interrupted: continue with --resume --out {plan.out}", file=sys.stderr)
                 return 130
-    records, stats = write_outputs(plan.out)
+    if not tasks:
+        records, stats = write_outputs(plan.out)
     print(summary_table(stats))
     print(f"wrote {plan.out / 'study.csv'}, study.json, study.png, tb/")
     return 1 if any(r["status"] != "done" for r in records) else 0

@@ -759,7 +759,7 @@ def run_trajopt(config: Any, run_dir: Path, monitor: Any, progress: bool, timing
         comparison = _comparison(cfg, rows, runs) if gammas else []
 
         # 3. Figures, TensorBoard.
-        import matplotlib.pyplot as plt
+        from gps_idg.media import save_figure
 
         figures = []
         dt = float(_make_env(cfg, cfg.goals[0]).dt)  # (s) control step
@@ -767,11 +767,8 @@ def run_trajopt(config: Any, run_dir: Path, monitor: Any, progress: bool, timing
             goal_xy = np.asarray(solved[_label(goal, None)]["record"]["goal_position"])
             fig = plot_trajectories(goal, goal_xy, solved, paths, gammas, dt)
             name = f"trajectories_goal{goal}.png"
-            fig.savefig(run_dir / name, dpi=110)
+            save_figure(fig, run_dir / name, monitor, f"trajopt/trajectories_goal_{goal}")
             figures.append(name)
-            if monitor is not None:
-                monitor.figure(f"trajopt/trajectories_goal_{goal}", fig)
-            plt.close(fig)
         if monitor is not None:
             _log_scalars(monitor, cfg, solved, rows, gammas)
 

@@ -184,3 +184,44 @@ def test_jacobian_matches_autograd():
     flat = torch.from_numpy(X.reshape(-1, 5)).float()
     ref = torch.func.vmap(torch.func.jacrev(pol.forward))(flat).detach().numpy().reshape(4, 6, 3, 5)
     np.testing.assert_allclose(J, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_adam_steps_bit_identically_to_torch_adam():
+    """The S-step's FusedAdam is torch.optim.Adam(fused=True) without its wrapper: after hundreds
+    of steps on the real minibatch gradients every weight, and every moment, is the same bits."""
+    from gps_idg.policies.neural import FusedAdam, minibatch_loss_and_grad
+
+    runs = []
+    for use_torch in (True, False):
+        pol = GaussianMLPPolicy(6, 3, PolicyNetConfig(hidden=(40, 40)), seed=5)
+        linears = pol._linears()
+        params = [p for layer in linears for p in (layer.weight, layer.bias)]
+        for p in params:
+            p.grad = torch.zeros_like(p)
+        if use_torch:
+            opt = torch.optim.Adam(params, lr=1e-3, weight_decay=5e-3, fused=True)
+        else:
+            opt = FusedAdam(params, lr=1e-3, weight_decay=5e-3)
+        g = torch.Generator().manual_seed(1)
+        with torch.no_grad():
+            for _ in range(300):
+                x, u = torch.randn(25, 6, generator=g), torch.randn(25, 3, generator=g)
+                minibatch_loss_and_grad(linears, x, u, torch.eye(3).expand(25, 3, 3))
+                opt.step()
+        if use_torch:
+            moments = [t for p in params for t in (opt.state[p]["exp_avg"], opt.state[p]["exp_avg_sq"])]
+        else:
+            moments = [t for pair in zip(opt.exp_avgs, opt.exp_avg_sqs) for t in pair]
+        runs.append(([p.detach().clone() for p in params], [m.clone() for m in moments]))
+    (w_ref, m_ref), (w_got, m_got) = runs
+    assert all(torch.equal(a, b) for a, b in zip(w_ref, w_got))
+    assert all(torch.equal(a, b) for a, b in zip(m_ref, m_got))
+    assert not torch.equal(w_ref[0], GaussianMLPPolicy(6, 3, PolicyNetConfig(hidden=(40, 40)), seed=5)._linears()[0].weight)
+
+
+def test_fused_adam_needs_allocated_gradients():
+    from gps_idg.policies.neural import FusedAdam
+
+    w = torch.zeros(3, requires_grad=True)
+    with pytest.raises(ValueError, match="grad"):
+        FusedAdam([w], lr=1e-3)

@@ -161,6 +161,9 @@ def test_study_writes_rows_aggregates_and_figures(reference):
     acc = EventAccumulator(str(out / "tb"))
     acc.Reload()
     assert acc.Tags()["images"] == ["study/summary"]
+    (event,) = acc.Images("study/summary")
+    assert event.encoded_image_string == png  # the figure is drawn once, for the file and TensorBoard
+    assert (event.width, event.height) == (int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big"))
     text = reference["stdout"]
     assert "peg_robust | 2/0/2 |" in text and "peg_bad_checkpoint | 0/2/2 |" in text
     assert "peg_robust_idg - peg_robust: gamma_star median difference" in text

@@ -11,7 +11,8 @@ P_nt = inv(pol_covar_t), and optional weights w_nt:
   of the weights above 1e-2, then divided by m (all ones stay all ones);
 - the loss of a minibatch B is  (1 / (2 |B|)) sum_{b in B} (u_b - mu(x_b))' w_b P_b (u_b - mu(x_b)),
   plus weight decay (Adam's L2 term, = GPS's 0.005 * sum ||theta||^2 / 2 on all parameters);
-- Adam, fixed learning rate, minibatches drawn from permutations of the data made by a
+- Adam (``FusedAdam``: torch's fused CPU Adam kernel without the Optimizer wrapper, bit-identical
+  to ``torch.optim.Adam(fused=True)``), fixed learning rate, minibatches drawn from permutations of the data made by a
   torch.Generator seeded from the given seed; a fresh optimiser per S-step (GPS kept Adam's
   moments across S-steps; a fresh one keeps the checkpoint to the network's state_dict);
   the gradients are written out by hand for this plain ReLU MLP (``minibatch_loss_and_grad``,
@@ -42,6 +43,7 @@ __all__ = [
     "GaussianMLPPolicy",
     "normalise_weights",
     "minibatch_loss_and_grad",
+    "FusedAdam",
 ]
 
 
@@ -106,6 +108,46 @@ def _torch_threads(n: int):
     finally:
         if torch.get_num_threads() != old:
             torch.set_num_threads(old)
+
+
+class FusedAdam:
+    """Adam exactly as ``torch.optim.Adam(params, lr, weight_decay=wd, fused=True)`` steps it on
+    the CPU (the same ATen kernel, ``torch._fused_adam_``, on the same state: first and second
+    moments, a float32 step count per tensor), without the ``torch.optim.Optimizer`` machinery.
+
+    At this network's size one S-step is thousands of microsecond-sized updates, and the
+    Optimizer's per-call work (hooks, grouping the tensors by device and dtype, the profiler
+    context) cost as much as the update itself; its constructor also imports ``torch._dynamo``
+    (about 2 s, once per process). The steps are bit-identical to ``torch.optim.Adam``'s
+    (tests/test_neural.py checks every parameter after hundreds of steps).
+
+    The gradients are read from each parameter's ``.grad`` (allocated before construction and
+    written in place, as ``minibatch_loss_and_grad`` does).
+    """
+
+    def __init__(self, params: list, lr: float, weight_decay: float = 0.0,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        if any(p.grad is None for p in params):
+            raise ValueError("FusedAdam needs every parameter's .grad allocated")
+        if len({(p.device, p.dtype) for p in params}) != 1:
+            raise ValueError("FusedAdam needs all parameters on one device with one dtype")
+        self.params = list(params)
+        self.grads = [p.grad for p in self.params]
+        self.exp_avgs = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sqs = [torch.zeros_like(p) for p in self.params]
+        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+        self.lr, self.weight_decay = float(lr), float(weight_decay)
+        self.beta1, self.beta2 = float(betas[0]), float(betas[1])
+        self.eps = float(eps)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        torch._foreach_add_(self.steps, 1)
+        torch._fused_adam_(
+            self.params, self.grads, self.exp_avgs, self.exp_avg_sqs, [], self.steps,
+            amsgrad=False, lr=self.lr, beta1=self.beta1, beta2=self.beta2,
+            weight_decay=self.weight_decay, eps=self.eps, maximize=False, grad_scale=None, found_inf=None,
+        )
 
 
 def normalise_weights(wt: np.ndarray) -> np.ndarray:
@@ -312,7 +354,7 @@ class GaussianMLPPolicy(nn.Module):
         params = [p for layer in linears for p in (layer.weight, layer.bias)]
         for p in params:
             p.grad = torch.zeros_like(p)
-        opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+        opt = FusedAdam(params, lr=config.lr, weight_decay=config.weight_decay)
         window = max(1, int(config.loss_every))
         losses = torch.zeros(iters // window)
         acc = torch.zeros(())

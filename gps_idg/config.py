@@ -6,8 +6,11 @@ tree: `--set gps.iterations=3 --set task.T=20`. Values are parsed as Python lite
 (`3`, `1e-3`, `(1.0, 2.0)`, `True`, `'mdgps'`); anything that is not a literal stays a string.
 
 Every config dataclass validates itself in `__post_init__` with `require(...)`, which raises
-`ConfigError(field, problem)`. The loader prefixes the field with its path, so a user sees one line
-such as `gps.kl_step: must be > 0, got -1.0`.
+`ConfigError(field, problem)` (both live in the dependency-free `gps_idg.errors`, so the maths
+modules use them without importing this loader; they are re-exported here). The loader prefixes
+the field with its path, so a user sees one line such as `gps.kl_step: must be > 0, got -1.0`.
+Values are checked against the fields' annotations on the way in (`--set`, a saved config.json):
+a float field takes finite numbers only, a section only its own fields.
 """
 
 from __future__ import annotations
@@ -16,14 +19,19 @@ import ast
 import dataclasses
 import importlib.util
 import json
+import math
+import sys
 import types
 import typing
 from pathlib import Path
 from typing import Any, Iterable
 
+from gps_idg.errors import ConfigError, check, require
+
 __all__ = [
     "ConfigError",
     "require",
+    "check",
     "load_experiment",
     "apply_overrides",
     "to_dict",
@@ -32,38 +40,41 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
-    """An invalid config value: `field` names it (dotted path), `problem` says what is wrong."""
-
-    def __init__(self, field: str, problem: str):
-        self.field = field
-        self.problem = problem
-        super().__init__(f"{field}: {problem}")
-
-    def prefixed(self, prefix: str) -> "ConfigError":
-        return ConfigError(f"{prefix}.{self.field}" if prefix else self.field, self.problem)
-
-
-def require(condition: bool, field: str, problem: str) -> None:
-    """Raise `ConfigError(field, problem)` unless `condition` holds."""
-    if not condition:
-        raise ConfigError(field, problem)
-
-
 def load_experiment(experiment_dir: str | Path) -> Any:
-    """Import `experiment_dir/config.py` and return its `CONFIG` (a frozen dataclass)."""
-    path = Path(experiment_dir) / "config.py"
+    """Import `experiment_dir/config.py` and return its `CONFIG` (a frozen dataclass).
+
+    Every failure is a one-line `ConfigError`: a missing directory or config.py, a syntax or
+    import error in it (its path and line), an invalid value of a config built there, no CONFIG.
+    """
+    directory = Path(experiment_dir)
+    path = directory / "config.py"
+    if not directory.is_dir():
+        raise ConfigError("experiment", f"no such experiment directory: {experiment_dir}")
     if not path.is_file():
         raise ConfigError("experiment", f"no config.py in {experiment_dir}")
-    spec = importlib.util.spec_from_file_location(f"_gps_idg_experiment_{path.parent.name}", path)
+    name = f"_gps_idg_experiment_{path.parent.name}"
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    # Registered while it runs (dataclasses defined in it look their module up by name).
+    previous = sys.modules.get(name)
+    sys.modules[name] = module
     try:
         spec.loader.exec_module(module)
-    except ConfigError:
-        raise
+    except Exception as err:
+        if previous is None:
+            sys.modules.pop(name, None)
+        else:
+            sys.modules[name] = previous
+        if isinstance(err, ConfigError):  # a config built in config.py is invalid
+            raise ConfigError(f"{path}: {err.field}", err.problem) from None
+        if isinstance(err, SyntaxError):
+            raise ConfigError(str(err.filename or path), f"syntax error at line {err.lineno}: {err.msg}") from None
+        if isinstance(err, ImportError):
+            raise ConfigError(str(path), f"import failed: {err}") from None
+        raise ConfigError(str(path), f"raised {type(err).__name__}: {err}") from None
     config = getattr(module, "CONFIG", None)
-    if config is None or not dataclasses.is_dataclass(config):
+    if config is None or not dataclasses.is_dataclass(config) or isinstance(config, type):
         raise ConfigError("CONFIG", f"{path} must define CONFIG, a config dataclass instance")
     return config
 
@@ -71,8 +82,40 @@ def load_experiment(experiment_dir: str | Path) -> Any:
 def _parse_value(text: str) -> Any:
     try:
         return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
+    except Exception:  # ValueError, SyntaxError, TypeError, MemoryError, RecursionError
         return text
+
+
+def _is_section(annotation: Any) -> bool:
+    return isinstance(annotation, type) and dataclasses.is_dataclass(annotation)
+
+
+def _coerce_union(value: Any, args: tuple, field: str) -> Any:
+    options = [a for a in args if a is not type(None)]
+    if value is None:
+        if type(None) in args:
+            return None
+        raise ConfigError(field, "must not be None")
+    if len(options) == 1:  # X | None: X's own error (with its own field, inside a section)
+        return _coerce(value, options[0], field)
+    for arg in options:
+        if _is_section(arg) and isinstance(value, arg):
+            return value
+    sections = [a for a in options if _is_section(a)]
+    if isinstance(value, dict) and sections:
+        # The section whose fields hold every key given; its errors are the user's.
+        fitting = [a for a in sections if set(value) <= {f.name for f in dataclasses.fields(a)}]
+        if fitting:
+            return _coerce(value, fitting[0], field)
+        raise ConfigError(field, f"the keys {sorted(value)} fit none of "
+                                 f"{', '.join(a.__name__ for a in sections)}")
+    errors = []
+    for arg in options:
+        try:
+            return _coerce(value, arg, field)
+        except ConfigError as err:
+            errors.append(err.problem)
+    raise ConfigError(field, "; ".join(errors))
 
 
 def _coerce(value: Any, annotation: Any, field: str) -> Any:
@@ -82,19 +125,9 @@ def _coerce(value: Any, annotation: Any, field: str) -> Any:
     if annotation is Any:
         return value
     if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, field)
-            except ConfigError as err:
-                errors.append(err.problem)
-        raise ConfigError(field, "; ".join(errors))
+        return _coerce_union(value, args, field)
     if origin is typing.Literal:
-        if value not in args:
+        if value not in args or isinstance(value, bool) != any(isinstance(a, bool) for a in args):
             raise ConfigError(field, f"must be one of {list(args)}, got {value!r}")
         return value
     if origin is tuple:
@@ -110,7 +143,13 @@ def _coerce(value: Any, annotation: Any, field: str) -> Any:
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(field, f"must be a number, got {value!r}")
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond the floats
+            number = math.inf
+        if not math.isfinite(number):
+            raise ConfigError(field, f"must be a finite number, got {value!r}")
+        return number
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(field, f"must be an integer, got {value!r}")
@@ -123,7 +162,7 @@ def _coerce(value: Any, annotation: Any, field: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(field, f"must be a string, got {value!r}")
         return value
-    if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
+    if _is_section(annotation):
         if isinstance(value, annotation):
             return value
         if isinstance(value, dict):
@@ -144,6 +183,8 @@ def _replace_path(config: Any, path: list[str], value: Any, prefix: str) -> Any:
         raise ConfigError(full, f"unknown field (known: {', '.join(sorted(names))})")
     current = getattr(config, name)
     if rest:
+        if current is None:
+            raise ConfigError(full, "is None in this experiment; cannot set its sub-fields")
         if not dataclasses.is_dataclass(current):
             raise ConfigError(full, "is not a section; cannot set sub-fields")
         new = _replace_path(current, rest, value, full)
@@ -153,6 +194,8 @@ def _replace_path(config: Any, path: list[str], value: Any, prefix: str) -> Any:
         return dataclasses.replace(config, **{name: new})
     except ConfigError as err:
         raise err.prefixed(prefix) from None
+    except (TypeError, ValueError) as err:  # a check that is not a ConfigError: name the field set
+        raise ConfigError(full, str(err)) from None
 
 
 def apply_overrides(config: Any, overrides: Iterable[str]) -> Any:
@@ -162,7 +205,7 @@ def apply_overrides(config: Any, overrides: Iterable[str]) -> Any:
             raise ConfigError(item, "override must look like key=value")
         key, text = item.split("=", 1)
         key = key.strip()
-        if not key:
+        if not key or any(not part.strip() for part in key.split(".")):
             raise ConfigError(item, "override has an empty key")
         config = _replace_path(config, key.split("."), _parse_value(text.strip()), "")
     return config
@@ -179,21 +222,28 @@ def to_dict(config: Any) -> Any:
 
 def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
     """Rebuild a config dataclass from `to_dict` output, validating every field."""
+    if not isinstance(data, dict):
+        raise ConfigError(prefix or cls.__name__,
+                          f"must be a JSON object of {cls.__name__} fields, got {type(data).__name__}")
     hints = _field_types(cls)
     kwargs = {}
     known = {f.name for f in dataclasses.fields(cls)}
     for key in data:
         if key not in known:
-            full = f"{prefix}.{key}" if prefix else key
+            full = f"{prefix}.{key}" if prefix else str(key)
             raise ConfigError(full, "unknown field")
     for f in dataclasses.fields(cls):
+        full = f"{prefix}.{f.name}" if prefix else f.name
         if f.name in data:
-            full = f"{prefix}.{f.name}" if prefix else f.name
             kwargs[f.name] = _coerce(data[f.name], hints[f.name], full)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(full, "missing (the field has no default)")
     try:
         return cls(**kwargs)
     except ConfigError as err:
         raise err.prefixed(prefix) from None
+    except (TypeError, ValueError) as err:  # a check that is not a ConfigError
+        raise ConfigError(prefix or cls.__name__, str(err)) from None
 
 
 def to_text_table(config: Any) -> str:

@@ -55,6 +55,10 @@ class PegCostConfig:
         require(len(self.ee_weights) == 6, "ee_weights", f"needs 6 entries, got {len(self.ee_weights)}")
         require(self.alpha > 0, "alpha", f"must be > 0, got {self.alpha}")
         require(self.torque_scale >= 0, "torque_scale", f"must be >= 0, got {self.torque_scale}")
+        require(all(w >= 0 for w in self.ee_weights), "ee_weights", f"must be >= 0, got {self.ee_weights}")
+        for name in ("l1", "l2", "final_l1", "final_l2", "final_weight_multiplier"):
+            value = getattr(self, name)
+            require(value >= 0, name, f"must be >= 0, got {value}")
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,10 @@ class NavigationCostConfig:
         require(self.state_alpha > 0, "state_alpha", f"must be > 0, got {self.state_alpha}")
         require(self.control_alpha > 0, "control_alpha", f"must be > 0, got {self.control_alpha}")
         require(self.final_multiplier >= 0, "final_multiplier", f"must be >= 0, got {self.final_multiplier}")
+        require(all(w >= 0 for w in self.state_weights), "state_weights", f"must be >= 0, got {self.state_weights}")
+        require(self.velocity_weight >= 0, "velocity_weight", f"must be >= 0, got {self.velocity_weight}")
+        require(all(w > 0 for w in self.control_weights), "control_weights",
+                f"must be > 0, got {self.control_weights}")
 
 
 @dataclass(frozen=True)
@@ -108,7 +116,13 @@ class TaskConfig:
     """Append the goal's position relative to the base to the policy's input (youBot)."""
 
     def __post_init__(self) -> None:
+        require(isinstance(self.env, str) and bool(self.env), "env", f"must name an environment, got {self.env!r}")
         require(len(self.train_conditions) > 0, "train_conditions", "needs at least one condition")
+        for name in ("train_conditions", "heldout_conditions"):
+            given = getattr(self, name)
+            require(all(c >= 0 for c in given), name, f"must be condition indices >= 0, got {given}")
+            twice = sorted({c for c in given if given.count(c) > 1})
+            require(not twice, name, f"lists condition {twice[0] if len(twice) == 1 else twice} twice" if twice else "")
         require(self.T >= 0, "T", f"must be >= 0, got {self.T}")
         overlap = set(self.train_conditions) & set(self.heldout_conditions)
         require(not overlap, "heldout_conditions", f"overlaps the training conditions: {sorted(overlap)}")

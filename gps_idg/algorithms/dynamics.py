@@ -54,6 +54,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 from threadpoolctl import ThreadpoolController
 
+from gps_idg.errors import require
+
 __all__ = [
     "NIWPrior",
     "GMMPriorConfig",
@@ -165,10 +167,16 @@ class GMMPriorConfig:
     """Limit BLAS/OpenMP to one thread while fitting and evaluating the mixture."""
 
     def __post_init__(self) -> None:
-        if self.max_clusters < 2 or self.min_samples_per_cluster < 1 or self.max_samples < 1:
-            raise ValueError("need max_clusters >= 2, min_samples_per_cluster >= 1, max_samples >= 1")
-        if self.strength < 0 or self.max_iter < 1 or self.tol <= 0 or self.reg_covar < 0:
-            raise ValueError("need strength >= 0, max_iter >= 1, tol > 0, reg_covar >= 0")
+        require(self.max_clusters >= 2, "max_clusters", f"must be >= 2, got {self.max_clusters}")
+        require(self.min_samples_per_cluster >= 1, "min_samples_per_cluster",
+                f"must be >= 1, got {self.min_samples_per_cluster}")
+        require(self.max_samples >= 1, "max_samples", f"must be >= 1, got {self.max_samples}")
+        require(self.strength >= 0, "strength", f"must be >= 0, got {self.strength}")
+        require(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
+        require(self.tol > 0, "tol", f"must be > 0, got {self.tol}")
+        require(self.reg_covar >= 0, "reg_covar", f"must be >= 0, got {self.reg_covar}")
+        require(self.init_params in ("kmeans", "k-means++", "random", "random_from_data"), "init_params",
+                f"must be 'kmeans', 'k-means++', 'random' or 'random_from_data', got {self.init_params!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -188,10 +196,10 @@ class DynamicsConfig:
     """Limit BLAS to one thread in the batched per-step maths (small matrices)."""
 
     def __post_init__(self) -> None:
-        if self.regularization < 0 or self.initial_state_var < 0:
-            raise ValueError("regularization and initial_state_var must be >= 0")
-        if self.mean not in ("empirical", "posterior"):
-            raise ValueError(f"mean must be 'empirical' or 'posterior', got {self.mean!r}")
+        require(self.regularization >= 0, "regularization", f"must be >= 0, got {self.regularization}")
+        require(self.initial_state_var >= 0, "initial_state_var", f"must be >= 0, got {self.initial_state_var}")
+        require(self.mean in ("empirical", "posterior"), "mean",
+                f"must be 'empirical' or 'posterior', got {self.mean!r}")
 
 
 @dataclasses.dataclass(frozen=True)

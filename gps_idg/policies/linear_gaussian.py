@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gps_idg.algorithms import lqr
+from gps_idg.errors import require
 
 __all__ = ["LinearGaussianPolicy", "InitLQRConfig", "guess_dynamics", "init_lqr"]
 
@@ -181,6 +182,12 @@ class InitLQRConfig:
     """Multiplier of the whole cost at the last step."""
     init_acc: tuple[float, ...] | None = None
     """Guessed constant joint accelerations [dU] (rad/s^2) of the double integrator; None: zeros."""
+
+    def __post_init__(self) -> None:
+        require(self.init_var > 0, "init_var", f"must be > 0, got {self.init_var}")
+        require(self.stiffness >= 0, "stiffness", f"must be >= 0, got {self.stiffness}")
+        require(self.stiffness_vel >= 0, "stiffness_vel", f"must be >= 0, got {self.stiffness_vel}")
+        require(self.final_weight > 0, "final_weight", f"must be > 0, got {self.final_weight}")
 
 
 def guess_dynamics(

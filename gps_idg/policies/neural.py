@@ -36,6 +36,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from gps_idg.errors import require
+
 __all__ = [
     "PolicyNetConfig",
     "SStepConfig",
@@ -60,6 +62,12 @@ class PolicyNetConfig:
     alone). One thread: 0.75 ms for 2000 states here; two threads on the shared 2-core machine:
     65 ms."""
 
+    def __post_init__(self) -> None:
+        require(all(isinstance(h, int) and h >= 1 for h in self.hidden), "hidden",
+                f"must be layer sizes >= 1, got {self.hidden}")
+        require(self.init_var > 0, "init_var", f"must be > 0, got {self.init_var}")
+        require(self.num_threads >= 0, "num_threads", f"must be >= 0, got {self.num_threads}")
+
 
 @dataclass(frozen=True)
 class SStepConfig:
@@ -81,6 +89,15 @@ class SStepConfig:
     afterwards. 0 leaves the setting alone."""
     loss_every: int = 100
     """Record the mean minibatch loss over every this many steps in ``SStepResult.losses``."""
+
+    def __post_init__(self) -> None:
+        require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
+        require(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
+        require(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
+        require(self.weight_decay >= 0, "weight_decay", f"must be >= 0, got {self.weight_decay}")
+        require(self.ent_reg >= 0, "ent_reg", f"must be >= 0, got {self.ent_reg}")
+        require(self.num_threads >= 0, "num_threads", f"must be >= 0, got {self.num_threads}")
+        require(self.loss_every >= 1, "loss_every", f"must be >= 1, got {self.loss_every}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -35,6 +35,7 @@ from gps_idg.algorithms.dynamics import (
     condition_gaussian,
     niw_map,
 )
+from gps_idg.errors import require
 
 __all__ = ["PolicyPriorConfig", "PolicyLinearization", "PolicyPriorGMM"]
 
@@ -53,8 +54,9 @@ class PolicyPriorConfig:
     """Mean convention of ``niw_map``: "empirical" (GPS) or "posterior"."""
 
     def __post_init__(self) -> None:
-        if self.regularization < 0:
-            raise ValueError("regularization must be >= 0")
+        require(self.regularization >= 0, "regularization", f"must be >= 0, got {self.regularization}")
+        require(self.mean in ("empirical", "posterior"), "mean",
+                f"must be 'empirical' or 'posterior', got {self.mean!r}")
 
 
 @dataclasses.dataclass(frozen=True)

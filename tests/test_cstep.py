@@ -9,6 +9,8 @@ from scipy.optimize import minimize
 from gps_idg.algorithms import cstep, lqr
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 
+import precise_lq
+
 
 def lq_problem(seed, M=3, T=20, dX=4, dU=2):
     """Random stable-ish linear-Gaussian dynamics, a convex quadratic cost and a reference controller."""
@@ -80,6 +82,57 @@ def test_new_controller_solves_the_lagrangian():
     back = lqr.lqr_backward(dyn.Fm, dyn.fv, fCm, fcv)
     np.testing.assert_allclose(res.policy.K, back.K, atol=1e-10)
     np.testing.assert_allclose(res.policy.inv_pol_covar, back.Quu, rtol=1e-8, atol=1e-10)
+
+
+def confident_problem(seed, K_max, precision, T=10):
+    """``lq_problem`` (one condition) with the action in units s times smaller and a confident
+    reference: gains of largest entry K_max, precision ``precision`` I (the late-MDGPS regime)."""
+    dyn, Cm, cv, ref = lq_problem(seed, M=1, T=T)
+    rng = np.random.default_rng(100 + seed)
+    dX, dU = 4, 2
+    K0, k0 = 0.3 * rng.standard_normal(ref.K.shape), 0.3 * rng.standard_normal(ref.k.shape)
+    s = K_max / np.abs(K0).max()
+    u = slice(dX, dX + dU)
+    dyn.Fm[..., u] /= s
+    Cm[..., u, :] /= s
+    Cm[..., :, u] /= s
+    cv[..., u] /= s
+    S = np.broadcast_to(np.eye(dU) / precision, ref.pol_covar.shape)
+    return dyn, Cm, cv, LinearGaussianPolicy(s * K0, s * k0, S)
+
+
+@pytest.mark.parametrize("K_max, precision, eta", [(30.0, 1e4, 1e6), (100.0, 1e6, 1e10), (1e3, 1e2, 1e6)])
+def test_large_eta_matches_a_high_precision_reference(K_max, precision, eta):
+    """At large eta a confident reference puts K'PK blocks into the augmented cost that are many
+    orders above Cm / eta. The controller at that eta (the bound inactive at min_eta = eta)
+    equals the LQR of the augmented cost solved in 60-digit arithmetic, rounded: within one
+    unit in the last place (the absolute-coordinate form is tens of units off)."""
+    dyn, Cm, cv, ref = confident_problem(0, K_max, precision)
+    res = cstep.kl_constrained_step(dyn, Cm, cv, ref, 1e9, config=cstep.CStepConfig(min_eta=eta))
+    assert res.inactive and res.eta == eta
+    T = Cm.shape[1]
+    cost = [precise_lq.augmented_cost(Cm[0, t], cv[0, t], ref.K[0, t], ref.k[0, t],
+                                      ref.inv_pol_covar[0, t], eta, Cm.shape[-1]) for t in range(T)]
+    exact = precise_lq.backward(dyn.Fm[0], dyn.fv[0], None, None, 2, decimal_cost=cost)
+    assert exact["u_ok"].all()
+    for ours, want in ((res.policy.K[0], exact["Ku"]), (res.policy.k[0], exact["ku"])):
+        assert np.all(np.abs(ours - want) <= np.spacing(np.abs(want)))
+
+
+def test_asymmetric_cost_counts_by_its_symmetric_part():
+    """0.5 xu'Cm xu sees only sym(Cm); the C-step with an asymmetric Cm is the C-step of sym(Cm)
+    (the change to relative coordinates uses Cm c0, which differs from sym(Cm) c0)."""
+    dyn, Cm, cv, ref = lq_problem(9)
+    A = np.random.default_rng(9).standard_normal(Cm.shape)
+    asym = Cm + 0.3 * (A - np.swapaxes(A, -1, -2))
+    eps = np.array([0.5, 2.0, 10.0])
+    res = cstep.kl_constrained_step(dyn, asym, cv, ref, eps)
+    want = cstep.kl_constrained_step(dyn, Cm, cv, ref, eps)
+    np.testing.assert_array_equal(res.iterations, want.iterations)
+    np.testing.assert_allclose(res.eta, want.eta, rtol=1e-12)
+    np.testing.assert_allclose(res.policy.K, want.policy.K, atol=1e-12)
+    np.testing.assert_allclose(res.policy.k, want.policy.k, atol=1e-12)
+    np.testing.assert_allclose(res.kl, want.kl, rtol=1e-10)
 
 
 # ------------------------------------------------------------------ brute force on a tiny 1-D system

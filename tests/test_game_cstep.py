@@ -9,6 +9,8 @@ from scipy.optimize import root
 from gps_idg.algorithms import cstep, game_cstep, idg, lqr
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 
+import precise_lq
+
 DYN = ("Fm", "fv", "dyn_covar", "x0mu", "x0sigma")
 
 
@@ -248,6 +250,75 @@ def test_kl_rising_below_the_unbounded_eta_is_handled():
     res = game_cstep.kl_constrained_game_step(entry(dyn, 0), Cm[0], cv[0], ref[0], 0.5)
     assert kl0.min() > 0.5 and not res.converged and res.bounded
     assert res.kl <= kl0.min() * (1 + 1e-3) and res.eta < res.unbounded_eta
+
+
+# ------------------------------------------------------------------ (3b) large eta, confident reference
+def confident_game(seed, K_max, precision, T=10):
+    """``lq_game`` (one condition) with the action u in units s times smaller and a confident
+    reference: gains of largest entry K_max, precision ``precision`` I (the late-MDGPS regime)."""
+    dyn, Cm, cv, ref = lq_game(seed, M=1, T=T)
+    rng = np.random.default_rng(100 + seed)
+    dX, dU = 4, 2
+    K0, k0 = 0.3 * rng.standard_normal(ref.K.shape), 0.3 * rng.standard_normal(ref.k.shape)
+    s = K_max / np.abs(K0).max()
+    u = slice(dX, dX + dU)
+    dyn.Fm[..., u] /= s
+    Cm[..., u, :] /= s
+    Cm[..., :, u] /= s
+    cv[..., u] /= s
+    S = np.broadcast_to(np.eye(dU) / precision, ref.pol_covar.shape)
+    return dyn, Cm, cv, LinearGaussianPolicy(s * K0, s * k0, S)
+
+
+@pytest.mark.parametrize("K_max, precision, eta", [(30.0, 1e4, 1e6), (100.0, 1e6, 1e10)])
+def test_large_eta_matches_a_high_precision_reference(K_max, precision, eta):
+    """At large eta a confident reference puts K'PK blocks into the augmented cost that are many
+    orders above Cm / eta, and in absolute coordinates the pass subtracts them to round-off (the
+    adversary's gains then come out 1e-3 off, or Q~_vv loses definiteness and the game is
+    reported unbounded). The saddle point at that eta equals the game solved in 60-digit
+    arithmetic: the adversary and the u player's change to the reference to 1e-10, the u gains
+    within one unit in the last place; the same through the dual search (bound inactive at
+    min_eta = eta)."""
+    dX, dU = 4, 2
+    dyn, Cm, cv, ref = confident_game(0, K_max, precision)
+    T = Cm.shape[1]
+    cost = [precise_lq.augmented_cost(Cm[0, t], cv[0, t], ref.K[0, t], ref.k[0, t],
+                                      ref.inv_pol_covar[0, t], eta, dX + dU) for t in range(T)]
+    exact = precise_lq.backward(dyn.Fm[0], dyn.fv[0], None, None, dU, decimal_cost=cost,
+                                reference=(ref.K[0], ref.k[0]))
+    assert exact["u_ok"].all() and exact["v_ok"].all()
+
+    def rel(a, b):
+        return np.abs(a - b).max() / np.abs(b).max()
+
+    sad = game_cstep.game_step_at_eta(dyn, Cm, cv, ref, eta)
+    assert sad.bounded.all() and sad.v_ok.all()
+    assert rel(sad.adversary.K[0], exact["Kv"]) < 1e-10 and rel(sad.adversary.k[0], exact["kv"]) < 1e-10
+    assert rel(sad.game.Ku[0], exact["dKu"]) < 1e-10 and rel(sad.game.ku[0], exact["dku"]) < 1e-10
+    for ours, want in ((sad.policy.K[0], exact["Ku"]), (sad.policy.k[0], exact["ku"])):
+        assert np.all(np.abs(ours - want) <= np.spacing(np.abs(want)))
+    res = game_cstep.kl_constrained_game_step(dyn, Cm, cv, ref, 1e9,
+                                              config=game_cstep.GameCStepConfig(min_eta=eta))
+    assert res.inactive.all() and res.bounded.all() and np.all(res.eta == eta)
+    for a, b in ((res.policy.K, sad.policy.K), (res.policy.k, sad.policy.k),
+                 (res.adversary.K, sad.adversary.K), (res.adversary.k, sad.adversary.k)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_asymmetric_cost_counts_by_its_symmetric_part():
+    """0.5 z'Cm z sees only sym(Cm): the game step with an asymmetric Cm is that of sym(Cm)."""
+    dyn, Cm, cv, ref = lq_game(10)
+    A = np.random.default_rng(10).standard_normal(Cm.shape)
+    asym = Cm + 0.3 * (A - np.swapaxes(A, -1, -2))
+    eps = np.array([0.5, 5.0, 40.0])
+    res = game_cstep.kl_constrained_game_step(dyn, asym, cv, ref, eps)
+    want = game_cstep.kl_constrained_game_step(dyn, Cm, cv, ref, eps)
+    assert want.converged.all() and want.bounded.all()
+    np.testing.assert_array_equal(res.iterations, want.iterations)
+    np.testing.assert_allclose(res.eta, want.eta, rtol=1e-12)
+    for a, b in ((res.policy.K, want.policy.K), (res.policy.k, want.policy.k),
+                 (res.adversary.K, want.adversary.K), (res.adversary.k, want.adversary.k)):
+        np.testing.assert_allclose(a, b, atol=1e-12)
 
 
 # ------------------------------------------------------------------ (4) gamma below critical

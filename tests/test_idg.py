@@ -192,3 +192,30 @@ def test_shape_errors():
         game_backward(Fm, fv, Cm[..., :5, :5], cv, 2)
     with pytest.raises(ValueError):
         critical_gamma(*lti_example(), 10, bracket=(1e3, 1e4))
+
+
+@pytest.mark.parametrize("backend", ["compiled", "numpy"])
+@pytest.mark.parametrize("B", [2, 9])  # rows and lanes layouts of the compiled pass
+def test_saddle_flags_are_those_of_the_unregularised_game(backend, B):
+    """One step, Q_vv = diag(+0.05, -1) in problem 1: that game has no saddle. mu_v = 0.1 makes
+    Q_vv - mu_v I negative definite, so the regularised solve goes through, but the flags (and
+    ``bounded``) still report the game's own, unregularised condition."""
+    rng = np.random.default_rng(6)
+    dX, dU, dV = 3, 2, 2
+    Fm, fv, Cm, cv = random_game(rng, (B,), 1, dX, dU, dV, gamma=1.0)
+    Cm[1, 0, dX + dU:, dX + dU:] = np.diag([0.05, -1.0])
+    plain = game_backward(Fm, fv, Cm, cv, dU, backend=backend)
+    assert plain.bounded_all.tolist() == [i != 1 for i in range(B)]
+    assert not plain.v_ok[1, 0] and plain.u_ok[1, 0]
+    reg = game_backward(Fm, fv, Cm, cv, dU, mu_u=0.1, mu_v=0.1, backend=backend)
+    assert reg.bounded_all.tolist() == [i != 1 for i in range(B)]
+    assert not reg.v_ok[1, 0] and reg.u_ok.all()
+    assert reg.solved_all.all() and not plain.solved[1, 0]
+    # The gains are those of the regularised stage game, Q_uu + 0.1 I and Q_vv - 0.1 I.
+    Q, q = Cm[1, 0], cv[1, 0]
+    Qr = Q.copy()
+    Qr[dX:dX + dU, dX:dX + dU] += 0.1 * np.eye(dU)
+    Qr[dX + dU:, dX + dU:] -= 0.1 * np.eye(dV)
+    gains = -np.linalg.solve(Qr[dX:, dX:], np.c_[Qr[dX:, :dX], q[dX:]])
+    np.testing.assert_allclose(reg.Ku[1, 0], gains[:dU, :dX], atol=1e-12)
+    np.testing.assert_allclose(reg.kv[1, 0], gains[dU:, dX], atol=1e-12)

@@ -1,5 +1,6 @@
 """iLQG and iDG on LQ problems (one exact step), a pendulum swing-up and the youBot task."""
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from gps_idg.algorithms.ilqg import (
     idg,
     ilqg,
     initial_disturbance,
+    lq_expansion,
     rollout,
 )
 from gps_idg.algorithms.lqr import lqr_backward
@@ -146,6 +148,29 @@ def test_ilqg_pendulum_swing_up(schedule):
     np.testing.assert_allclose(rollout(PENDULUM, np.zeros(2), res.us), res.xs)
 
 
+def test_a_step_the_model_refuses_rejects_the_candidate():
+    """A model whose step raises (as an environment's step_state raises PhysicsError where MuJoCo
+    warns) at some line-search candidates: those candidates are rejected like non-finite ones and
+    the solver goes on, never accepting a trajectory the model refused."""
+    free = ilqg(PENDULUM, pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)), config=TrajOptConfig(tol_rel=1e-6))
+    limit = 0.95 * np.abs(free.xs[:, 1]).max()  # the free optimum is out of bounds
+    refused = [0]
+
+    def step(x, u, v=None):
+        nxt = pendulum_step(x, u, v)
+        if abs(nxt[1]) > limit:
+            refused[0] += 1
+            raise RuntimeError("Physics state is invalid")
+        return nxt
+
+    res = ilqg(Model(step, pendulum_linearize), pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)),
+               config=TrajOptConfig(tol_rel=1e-6))
+    assert refused[0] > 0 and np.all(np.isfinite(res.cost))
+    assert np.abs(res.xs[:, 1]).max() <= limit
+    assert res.cost[-1] >= free.cost[-1] and np.all(np.diff(res.cost) <= 1e-12)
+    assert abs(res.xs[-1, 0] - np.pi) < 0.1
+
+
 @pytest.mark.parametrize("schedule", ["tassa", "paper"])
 def test_idg_pendulum_swing_up_is_a_local_saddle(schedule):
     gamma = 0.1
@@ -182,6 +207,118 @@ def test_idg_flags_gamma_below_critical():
     res = idg(PENDULUM, pendulum_cost(1e-3), np.zeros(2), np.zeros((T_PEND, 1)),
               np.zeros((T_PEND, 1)), config=TrajOptConfig(max_iter=5))
     assert not res.saddle.all()
+
+
+def scalar_game(gamma, x0):
+    """x_1 = x_0 + u + v over one step, J = 0.25 u^2 - 0.5 gamma v^2 + 0.5 x_1^2: Q_uu = 1.5,
+    Q_vv = 1 - gamma (no saddle for gamma < 1), Q_uv = 1; x0 = 0 is a stationary point."""
+    one = np.eye(1)
+    cost = TrajectoryCost(CostSum(("u", TorqueCost(0.5), 1.0), ("v", DisturbancePenalty(gamma), 1.0)),
+                          CostSum(("xf", StateQuadraticCost(np.zeros(1), wx=1.0), 1.0)))
+    return linear_model(one, one, one), cost, np.array([x0]), np.zeros((1, 1)), np.zeros((1, 1))
+
+
+@pytest.mark.parametrize("schedule", ["tassa", "paper"])
+def test_idg_without_a_saddle_is_not_converged(schedule):
+    """Q_vv = +0.05: the regularised passes (mu_v > 0.05) solve the game and the iteration meets
+    its tolerance, but the game has no saddle, so iDG does not report convergence."""
+    model, cost, x0, us0, vs0 = scalar_game(0.95, 1.0)
+    res = idg(model, cost, x0, us0, vs0, config=TrajOptConfig(schedule=schedule))
+    assert res.reason.startswith("relative change of J below tol_rel")
+    assert res.saddle.tolist() == [False] and not res.converged
+    assert "no saddle" in res.reason
+    assert np.all(res.mu > 0.05)  # every accepted pass was regularised past Q_vv
+
+
+def _lq_problem(game):
+    rng = np.random.default_rng(2 if game else 1)
+    A, B, E, target = lq_setup(rng)
+    T, dX, dU, dV = 20, 3, 2, 2
+    run = [("x", StateQuadraticCost(target, wx=1.0), 1.0), ("u", TorqueCost(0.5), 1.0)]
+    if game:
+        run.append(("v", DisturbancePenalty(3.0), 1.0))
+    cost = TrajectoryCost(CostSum(*run), CostSum(("xf", StateQuadraticCost(target, wx=5.0), 1.0)))
+    x0 = rng.normal(size=dX)
+    dZ = dX + dU + (dV if game else 0)
+    Cm = np.zeros((T, dZ, dZ))
+    Cm[:, :dX, :dX], Cm[:, dX:dX + dU, dX:dX + dU] = np.eye(dX), 0.5 * np.eye(dU)
+    cv = np.zeros((T, dZ))
+    cv[:, :dX] = -target
+    if game:
+        Cm[:, dX + dU:, dX + dU:] = -3.0 * np.eye(dV)
+        exact = game_backward(np.broadcast_to(np.c_[A, B, E], (T, dX, dZ)), np.zeros((T, dX)), Cm,
+                              cv, dU, Vxx_final=5.0 * np.eye(dX), Vx_final=-5.0 * target)
+    else:
+        exact = lqr_backward(np.broadcast_to(np.c_[A, B], (T, dX, dZ)), np.zeros((T, dX)), Cm, cv,
+                             Vxx_final=5.0 * np.eye(dX), Vx_final=-5.0 * target)
+    const = 0.5 * target @ target * T + 2.5 * target @ target
+    J_opt = 0.5 * x0 @ exact.Vxx[0] @ x0 + x0 @ exact.Vx[0] + exact.Vc[0] + const
+    model = linear_model(A, B, E if game else None)
+    return model, cost, x0, np.zeros((T, dU)), (np.zeros((T, dV)) if game else None), J_opt
+
+
+@pytest.mark.parametrize("schedule", ["tassa", "paper"])
+@pytest.mark.parametrize("game", [False, True])
+def test_feedforward_stop_needs_a_small_regulariser(schedule, game):
+    """At mu = 1e10 the feedforward of the first pass is below tol_grad only because of mu. The
+    solvers go on until mu < mu_stop and stop at the optimum (LQ: the LQR / game value)."""
+    model, cost, x0, us0, vs0, J_opt = _lq_problem(game)
+    cfg = TrajOptConfig(schedule=schedule, mu_init=1e10, tol_rel=0.0)
+    res = (idg(model, cost, x0, us0, vs0, config=cfg) if game
+           else ilqg(model, cost, x0, us0, config=cfg))
+    assert res.converged and res.reason == "feedforward below tol_grad"
+    assert res.mu[-1] < cfg.mu_stop and res.iterations > 5
+    np.testing.assert_allclose(res.cost[-1], J_opt, rtol=1e-9)
+    first = (idg(model, cost, x0, us0, vs0, config=dataclasses.replace(cfg, max_iter=1)) if game
+             else ilqg(model, cost, x0, us0, config=dataclasses.replace(cfg, max_iter=1)))
+    gnorm = np.abs(np.concatenate([first.backward.ku, first.backward.kv], axis=-1) if game
+                   else first.backward.k).max(axis=-1).mean()
+    assert gnorm < cfg.tol_grad  # the first, heavily regularised feedforward was "small"
+
+
+def expected_schedule(cfg, threshold, iterations):
+    """The regulariser of each iteration and the failed passes, from the rules of the ilqg module
+    docstring, when a backward pass fails exactly while mu <= threshold and every line search
+    accepts."""
+    mu, delta, failures, mus = cfg.mu_init, 1.0, 0, []
+    for _ in range(iterations):
+        while not mu > threshold:
+            failures += 1
+            if cfg.schedule == "tassa":
+                delta = max(cfg.delta0, delta * cfg.delta0)
+                mu = max(cfg.mu_min, mu * delta)
+            else:
+                mu = max(cfg.mu_min, mu * cfg.paper_increase)
+        mus.append(mu)
+        if cfg.schedule == "tassa":
+            delta = min(1.0 / cfg.delta0, delta / cfg.delta0)
+            mu = mu * delta if mu * delta > cfg.mu_min else 0.0
+        else:
+            mu = max(cfg.mu_min, mu * cfg.paper_decrease)
+    return np.array(mus), failures
+
+
+@pytest.mark.parametrize("schedule", ["tassa", "paper"])
+@pytest.mark.parametrize("gamma, mu_init", [(0.95, 1e-3), (1.0 - 1.5e-6, 0.0), (1.0 - 1.5e-6, 1.0)])
+def test_regularisation_schedule_sequence(schedule, gamma, mu_init):
+    """A game sitting at its stationary point with Q_vv = 1 - gamma > 0: every pass with
+    mu <= Q_vv fails (the regularised v block is not negative definite), every other one gives a
+    zero step that the line search accepts. The first passes fail (mu_init <= Q_vv), or mu falls
+    to Q_vv over consecutive accepted steps (mu_init = 1), and the regulariser follows the
+    schedule exactly: each iteration's mu and the number of failed passes, through the floor
+    mu_min and (tassa) the drop to 0."""
+    model, cost, x0, us0, vs0 = scalar_game(gamma, 0.0)
+    cfg = TrajOptConfig(schedule=schedule, mu_init=mu_init, tol_rel=0.0, tol_grad=0.0, max_iter=12)
+    Fm, Cm, cv, fin = lq_expansion(model, cost, rollout(model, x0, us0, vs0), us0, vs0, True)
+    Q_vv = float(game_backward(Fm, np.zeros((1, 1)), Cm, cv, 1, Vxx_final=fin.lxx,
+                               Vx_final=fin.lx).Qtt[0, 2, 2])
+    assert Q_vv == pytest.approx(1.0 - gamma, rel=1e-9) and Q_vv > 0
+    res = idg(model, cost, x0, us0, vs0, config=cfg)
+    mus, failures = expected_schedule(cfg, Q_vv, cfg.max_iter)
+    assert failures > 0 and res.backward_failures == failures
+    np.testing.assert_array_equal(res.alpha, 1.0)
+    np.testing.assert_allclose(res.mu, mus, rtol=1e-14, atol=0)
+    assert not res.converged and res.saddle.tolist() == [False]
 
 
 def youbot_runs(condition, gammas, schedule="paper"):

@@ -150,3 +150,54 @@ def test_unknown_backend_is_an_error():
         lqr_backward(Fm, fv, Cm, cv, backend="torch")
     with pytest.raises(ValueError, match="backend"):
         game_backward(*random_problem(rng, (), 3, 2, 2, game_dU=1), 1, backend="c")
+
+
+@pytest.mark.parametrize("B", [3, 12])  # rows and lanes
+@pytest.mark.parametrize("mu", [0.0, 0.5])
+def test_failing_game_step_is_masked_per_problem(B, mu):
+    """A game whose Q_uu is indefinite at one step (problem 0) and one whose Q_vv is positive at
+    one step (problem 1), beyond what mu repairs: there the step's gains are zero, its value is
+    that of u = v = 0, and the steps before it are the pass restarted from that value; the other
+    problems are untouched, and both backends agree on all of it."""
+    rng = np.random.default_rng(16)
+    dX, dU, dV, T = 3, 2, 2, 8
+    u, v = slice(dX, dX + dU), slice(dX + dU, dX + dU + dV)
+    Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dU + dV, game_dU=dU, gamma=30.0)
+    Cm[0, 4, u, u] = -50.0 * np.eye(dU)
+    Cm[1, 2, v, v] = 50.0 * np.eye(dV)
+    kw = dict(mu_u=mu, mu_v=mu, Vxx_final=np.eye(dX), Vx_final=rng.normal(size=dX))
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy", **kw)
+    res = game_backward(Fm, fv, Cm, cv, dU, **kw)
+    assert_same(res, ref, GAME_FIELDS + ("solved",))
+    assert res.bounded_all.tolist() == [b > 1 for b in range(B)]
+    assert not res.u_ok[0, 4] and not res.solved[0, 4] and res.solved[0, 5:].all()
+    assert not res.v_ok[1, 2] and not res.solved[1, 2] and res.u_ok[1, 2] and res.solved[1, 3:].all()
+    for b, t in ((0, 4), (1, 2)):
+        np.testing.assert_array_equal(res.Ku[b, t], 0.0)
+        np.testing.assert_array_equal(res.kv[b, t], 0.0)
+        np.testing.assert_allclose(res.Vxx[b, t], res.Qtt[b, t, :dX, :dX], atol=1e-12)
+        np.testing.assert_allclose(res.Vx[b, t], res.Qt[b, t, :dX], atol=1e-12)
+        before = game_backward(Fm[b, :t], fv[b, :t], Cm[b, :t], cv[b, :t], dU, mu_u=mu, mu_v=mu,
+                               Vxx_final=res.Vxx[b, t], Vx_final=res.Vx[b, t])
+        for name in ("Ku", "kv", "Vxx", "u_ok", "v_ok", "solved"):
+            np.testing.assert_allclose(getattr(before, name), getattr(res, name)[b, :t + (name == "Vxx")],
+                                       atol=1e-10, err_msg=name)
+
+
+@pytest.mark.parametrize("B", [2, 9])  # rows and lanes
+def test_asymmetric_cost_is_solved_by_its_symmetric_part(B):
+    """0.5 z'Cm z sees only sym(Cm): both backends give the results of sym(Cm), for the LQR and
+    the game (they used to differ: the kernels read the lower triangle, numpy the full matrix)."""
+    rng = np.random.default_rng(17)
+    dX, dU, dV, T = 4, 2, 2, 6
+    for game_dU, dW in ((None, dU), (dU, dU + dV)):
+        Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dW, game_dU=game_dU, gamma=30.0)
+        A = rng.normal(size=Cm.shape)
+        Ca = Cm + (A - np.swapaxes(A, -1, -2))  # same quadratic form, asymmetric matrix
+        if game_dU is None:
+            fields, solve = LQR_FIELDS, lambda C, **kw: lqr_backward(Fm, fv, C, cv, **kw)
+        else:
+            fields, solve = GAME_FIELDS, lambda C, **kw: game_backward(Fm, fv, C, cv, dU, **kw)
+        sym = solve(Cm, backend="numpy")
+        for backend in ("compiled", "numpy"):
+            assert_same(solve(Ca, backend=backend), sym, fields)  # Qtt, dV, Vc included

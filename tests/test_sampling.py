@@ -1,7 +1,5 @@
 """Tests of gps_idg.sampling: smoothed noise, batched rollouts, the disturbance input."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -163,20 +161,31 @@ def test_bad_policy_shape_is_rejected():
         sample(envs, pol, 2, np.random.default_rng(0))
 
 
-def test_sampler_overhead_is_small():
-    """4 conditions x 5 samples x 100 steps: time beyond the (here trivial) physics."""
+def test_controllers_are_evaluated_once_per_step_for_all_samples():
+    """The sampler's cost beyond the physics is one batched call of each controller per step:
+    4 conditions x 5 samples x 100 steps make 100 policy and 100 adversary calls on all 20
+    states at once, and 2000 physics steps."""
     M, N, T = 4, 5, 100
     envs = [LinearSystem(seed=m, dX=26, dU=7, dV=7, T=T) for m in range(M)]
-    pol = lg_policy(np.random.default_rng(0), M, T, 7, 26, scale=0.01)
-    sample(envs, pol, N, np.random.default_rng(0))  # warm-up
-    for env in envs:
-        env.calls = 0
-    start = time.perf_counter()
-    sample(envs, pol, N, np.random.default_rng(1))
-    total = time.perf_counter() - start
+    rng = np.random.default_rng(0)
+    pol, adv = lg_policy(rng, M, T, 7, 26, scale=0.01), lg_policy(rng, M, T, 7, 26, scale=0.01)
+    calls = {"policy": [], "adversary": []}
+
+    def counted(name, controller):
+        def act(t, x, noise):
+            calls[name].append((t, x.shape))
+            return controller.act(t, x, noise)
+        return act
+
+    s = sample(envs, counted("policy", pol), N, np.random.default_rng(1),
+               adversary=counted("adversary", adv))
+    for name in calls:
+        assert calls[name] == [(t, (M, N, 26)) for t in range(T)], name
     assert sum(env.calls for env in envs) == M * N * T
-    # The linear "physics" itself costs about 2 us per call; the bound is very loose on purpose.
-    assert total < 1.0
+    # The same rollouts as the LinearGaussianPolicy objects themselves.
+    direct = sample(envs, pol, N, np.random.default_rng(1), adversary=adv)
+    np.testing.assert_array_equal(s.X_all, direct.X_all)
+    np.testing.assert_array_equal(s.V, direct.V)
 
 
 def test_peg_insertion_rollouts_of_the_initial_controller():

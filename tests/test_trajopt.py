@@ -26,6 +26,7 @@ from gps_idg.trajopt import (
     closed_loop,
     matched_random_disturbance,
     run_trajopt,
+    solver_config,
     stage_cost,
 )
 
@@ -236,12 +237,28 @@ def test_run_command_with_the_youbot_idg_config(tmp_path):
     assert (out / "trajopt.csv").is_file() and (out / "trajectories_goal0.png").is_file()
 
 
-def test_config_is_a_frozen_dataclass_with_field_docs():
-    cfg = TrajOptStageConfig()
+def test_config_settings_reach_the_solver_and_the_cost():
+    """The stage config is frozen, its solver settings are the solvers', and its cost settings
+    give the cost of the module docstring (computed here term by term at one state)."""
+    cfg = TrajOptStageConfig(schedule="paper", max_iter=7, tol_rel=1e-3, tol_grad=1e-4, mu_init=0.5,
+                             pose_weights=(2.0, 1.0, 0.5), pose_alpha=1e-3,
+                             control_weights=(1.0, 2.0, 1.0, 0.5), control_scale=0.2,
+                             disturbance_weights=(1.0, 1.0, 3.0, 1.0), disturbance_scale=0.4)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.solver = "ilqg"  # type: ignore[misc]
-    source = Path(__file__).resolve().parents[1].joinpath("gps_idg/trajopt.py").read_text()
-    for f in dataclasses.fields(TrajOptStageConfig):
-        assert f"    {f.name}:" in source, f.name
-        line_after = source.split(f"    {f.name}:", 1)[1].split("\n", 2)[1]
-        assert line_after.strip().startswith('"""'), f.name
+    solver = solver_config(cfg, keep_history=False)
+    assert (solver.schedule, solver.max_iter, solver.tol_rel, solver.tol_grad, solver.mu_init,
+            solver.keep_history) == ("paper", 7, 1e-3, 1e-4, 0.5, False)
+    goal = np.array([1.5, -1.5, 0.3])
+    x = np.array([[0.2, 0.1, -0.4, 0.5, 0.0, 0.1], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])  # [T+1, dX]
+    u, v = np.array([[0.3, -0.7, 1.1, 0.2]]), np.array([[-0.5, 0.4, 0.9, 0.1]])
+    dq = x[0, :3] - goal
+    pose = np.sqrt(1e-3 + np.sum(np.array([2.0, 1.0, 0.5]) * dq * dq))
+    control = 0.2 * np.sum(np.cosh(np.array([1.0, 2.0, 1.0, 0.5]) * u[0]) - 1.0)
+    disturbance = 0.4 * np.sum(np.cosh(np.array([1.0, 1.0, 3.0, 1.0]) * v[0]) - 1.0)
+    assert stage_cost(cfg, goal).total(x, u) == pytest.approx(pose + control, rel=1e-12)
+    assert stage_cost(cfg, goal, 2.5).total(x, u, v) == pytest.approx(pose + control - 2.5 * disturbance,
+                                                                        rel=1e-12)
+    rank_one = dataclasses.replace(cfg, cosh_elementwise=False)
+    assert stage_cost(rank_one, goal).total(x, u) == pytest.approx(
+        pose + 0.2 * (np.cosh(np.array([1.0, 2.0, 1.0, 0.5]) @ u[0]) - 1.0), rel=1e-12)

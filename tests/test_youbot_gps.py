@@ -47,8 +47,12 @@ def _check_gps(results: dict, iterations: int) -> None:
     assert last["cost_mean"] < 0.8 * first["cost_mean"], (first["cost_mean"], last["cost_mean"])
     assert np.mean(last["train_cost"]) < 0.8 * np.mean(first["train_cost"])
     final = gps["final"]
-    assert final["iteration"] == iterations - 1 and 0.0 <= final["train_success_rate"] <= 1.0
-    assert final["heldout_success_rate"] is not None
+    assert final["iteration"] == iterations - 1
+    # The final rates are the last iteration's successes: 4 training and 2 held-out conditions.
+    assert final["train_success_rate"] == np.mean(last["train_success"])
+    assert final["heldout_success_rate"] == np.mean(last["heldout_success"])
+    assert all(s == (d < 0.1) for s, d in zip(last["train_success"] + last["heldout_success"],
+                                              last["train_final_distance"] + last["heldout_final_distance"]))
 
 
 def _check_sweep(out: Path, results: dict, gammas: tuple[float, ...]) -> None:

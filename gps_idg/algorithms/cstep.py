@@ -31,6 +31,7 @@ from typing import Any, Literal
 import numpy as np
 
 from gps_idg.algorithms import lqr
+from gps_idg.errors import require
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
@@ -66,6 +67,15 @@ class CStepConfig:
     """Most dual-search iterations per condition."""
     max_ent_weight: float = 0.0
     """omega: weight of an extra entropy bonus (GPS's ``max_ent_traj``); 0 is the plain C-step."""
+
+    def __post_init__(self) -> None:
+        require(self.min_eta > 0, "min_eta", f"must be > 0, got {self.min_eta}")
+        require(self.max_eta > self.min_eta, "max_eta",
+                f"must be > min_eta ({self.min_eta}), got {self.max_eta}")
+        require(self.del0 > 0, "del0", f"must be > 0, got {self.del0}")
+        require(0 < self.tolerance < 1, "tolerance", f"must lie in (0, 1), got {self.tolerance}")
+        require(self.max_iterations >= 1, "max_iterations", f"must be >= 1, got {self.max_iterations}")
+        require(self.max_ent_weight >= 0, "max_ent_weight", f"must be >= 0, got {self.max_ent_weight}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +147,16 @@ class StepSizeConfig:
     rule: Literal["mean", "per_condition"] = "mean"
     """`mean`: predicted and actual improvements averaged over conditions and one multiplier
     for all (MDGPS's `_stepadjust`); `per_condition`: each condition from its own improvements."""
+
+    def __post_init__(self) -> None:
+        require(self.min_mult > 0, "min_mult", f"must be > 0, got {self.min_mult}")
+        require(self.min_mult <= self.max_mult, "min_mult",
+                f"must be <= max_mult ({self.max_mult}), got {self.min_mult}")
+        require(self.min_step_mult > 0, "min_step_mult", f"must be > 0, got {self.min_step_mult}")
+        require(self.min_step_mult <= self.max_step_mult, "min_step_mult",
+                f"must be <= max_step_mult ({self.max_step_mult}), got {self.min_step_mult}")
+        require(self.rule in ("mean", "per_condition"), "rule",
+                f"must be 'mean' or 'per_condition', got {self.rule!r}")
 
 
 def kl_epsilon(kl_step: float, step_mult: np.ndarray | float, T: int) -> np.ndarray:
@@ -264,7 +284,8 @@ def kl_constrained_step(
     Args:
         dynamics: object with Fm [..., T, dX, dXU], fv [..., T, dX], dyn_covar [..., T, dX, dX],
             x0mu [..., dX], x0sigma [..., dX, dX] (``dynamics.LinearGaussianDynamics``).
-        Cm, cv: quadratic cost around the samples [..., T, dXU, dXU], [..., T, dXU].
+        Cm, cv: quadratic cost around the samples [..., T, dXU, dXU], [..., T, dXU] (only the
+            symmetric part of Cm enters, as in ``lqr.lqr_backward``).
         reference: pbar with K [..., T, dU, dX], k [..., T, dU], and inv_pol_covar or pol_covar
             [..., T, dU, dU]: the previous controller (trajectory optimisation) or the linearised
             global policy (MDGPS), e.g. a ``LinearGaussianPolicy``.
@@ -303,7 +324,7 @@ def kl_constrained_step(
 
     Fm, fv, dyn_covar = flat(Fm, (T, dX, dXU)), flat(fv, (T, dX)), flat(dyn_covar, (T, dX, dX))
     x0mu, x0sigma = flat(x0mu, (dX,)), flat(x0sigma, (dX, dX))
-    Cm, cv = flat(Cm, (T, dXU, dXU)), flat(cv, (T, dXU))
+    Cm, cv = flat(lqr.sym(Cm), (T, dXU, dXU)), flat(cv, (T, dXU))  # only sym(Cm) is the cost
     Kr, kr, Pr = flat(Kr, (T, dU, dX)), flat(kr, (T, dU)), flat(Pr, (T, dU, dU))
     for name, a in (("Fm", Fm), ("fv", fv), ("dyn_covar", dyn_covar), ("x0mu", x0mu),
                     ("x0sigma", x0sigma), ("Cm", Cm), ("cv", cv)):

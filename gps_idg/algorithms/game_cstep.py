@@ -18,7 +18,11 @@ PKLm, PKLv the quadratic form of -log pbar(u|x) (``cstep._kl_terms``) placed on 
 of z (zero on every v row and column), omega the optional entropy weight (0 by default). The
 whole cost is divided, the v player's penalty included: a positive multiple of a zero-sum game
 has the same saddle point, so this is the saddle point of E[c] + eta KL. ``idg.game_backward``
-on (Cm~, cv~) gives the saddle-point gains; the u player's covariance is inv(Q~_uu) (default,
+on (Cm~, cv~) gives the saddle-point gains. As in ``cstep.kl_constrained_step`` the passes run in
+the coordinates [x; du; v] relative to the reference, u = Kbar x + kbar + du, where the KL term
+is 0.5 du' Pbar du with no x block (exact at the large eta of a confident reference, where the
+absolute form loses the gains, and even positive definiteness, to round-off); the u gains are
+mapped back as K = Kbar + dK, k = kbar + dk. The u player's covariance is inv(Q~_uu) (default,
 ``u_covariance = "stage"``: the exact maximum-entropy solution when v is a function of x only,
 as the returned adversary is) or inv(S~_u), S~_u = Q~_uu - Q~_uv Q~_vv^-1 Q~_vu (option
 ``"schur"``: the u player facing a v that could react to the sampled u). The adversary is
@@ -50,8 +54,10 @@ from gps_idg.algorithms.cstep import (
     _controller_arrays,
     _kl_terms,
     _precision_to_covar,
+    affine_substitution,
 )
 from gps_idg.algorithms.idg import GameResult, game_backward
+from gps_idg.errors import require
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
@@ -86,12 +92,10 @@ class GameCStepConfig(CStepConfig):
     ``bounded = False`` in the result."""
 
     def __post_init__(self) -> None:
-        if self.u_covariance not in _U_COVARIANCES:
-            raise ValueError(f"u_covariance must be one of {_U_COVARIANCES}, got {self.u_covariance!r}")
-        if not self.adversary_covar > 0:
-            raise ValueError(f"adversary_covar must be positive, got {self.adversary_covar}")
-        if not 0 < self.min_eta < self.max_eta:
-            raise ValueError(f"need 0 < min_eta < max_eta, got {self.min_eta}, {self.max_eta}")
+        super().__post_init__()  # the dual search's settings (CStepConfig)
+        require(self.u_covariance in _U_COVARIANCES, "u_covariance",
+                f"must be one of {list(_U_COVARIANCES)}, got {self.u_covariance!r}")
+        require(self.adversary_covar > 0, "adversary_covar", f"must be > 0, got {self.adversary_covar}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,7 +123,10 @@ class GameSaddle:
     sigma: np.ndarray
     """[..., T, dZ, dZ] closed-loop covariances of z."""
     game: GameResult
-    """The backward pass of the augmented game (value, Q, gains)."""
+    """The backward pass of the augmented game (value, Q, gains) in the coordinates [x; du; v]
+    relative to the reference: its Ku, ku are the changes du = Ku x + ku to the reference's action
+    (``policy.K`` = reference K + Ku); Kv, kv, Vxx, Vx and the (u, v) blocks of Qtt are those of
+    absolute coordinates; Vc lacks the constant terms of the change of coordinates."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,7 +177,12 @@ class UnboundedAdversaryError(ConditionStepError):
 # ---------------------------------------------------------------------- problem set-up
 @dataclass(frozen=True, eq=False)
 class _Problem:
-    """Flattened inputs [B, ...] of one game C-step and the sizes."""
+    """Flattened inputs [B, ...] of one game C-step and the sizes.
+
+    Fm, fv, dyn_covar, x0mu, x0sigma, Cm, cv are in absolute coordinates z = [x; u; v] (Cm
+    symmetrised); Fm_r, fv_r, Cm_r, cv_r the same problem in the coordinates [x; du; v] relative
+    to the reference (``_relative_coordinates``), where the KL term is PKLm_r = P on the du block.
+    """
 
     Fm: np.ndarray
     fv: np.ndarray
@@ -182,13 +194,41 @@ class _Problem:
     Kr: np.ndarray
     kr: np.ndarray
     Pr: np.ndarray
-    PKLm: np.ndarray
-    PKLv: np.ndarray
+    Fm_r: np.ndarray
+    fv_r: np.ndarray
+    Cm_r: np.ndarray
+    cv_r: np.ndarray
+    PKLm_r: np.ndarray
     lead: tuple[int, ...]
     T: int
     dX: int
     dU: int
     dV: int
+
+
+def _relative_coordinates(
+    K: np.ndarray, k: np.ndarray, Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The game over z = [x; u; v] in the coordinates [x; du; v], u = K x + k + du (the reference).
+
+    As ``cstep._relative_coordinates`` with v carried along unchanged: z = Tm [x; du; v] + c0,
+    Tm = [[I, 0, 0], [K, I, 0], [0, 0, I]], c0 = [0; k; 0], and Fm' = Fm Tm, fv' = fv + Fm c0,
+    Cm' = Tm' Cm Tm, cv' = Tm' (cv + Cm c0) (Cm symmetric). There -log pbar(u|x) is
+    0.5 du' P du: the KL term has no x block and no linear term, so the backward pass never forms
+    the difference of the large, nearly equal x blocks K'PK of a confident reference, which at
+    large eta is round-off. The (du, v) blocks of every Q are the (u, v) blocks of absolute
+    coordinates, and the value is the same function of x (up to the constants dropped here).
+    """
+    dU, dX = K.shape[-2:]
+    dZ = Fm.shape[-1]
+    dXU = dX + dU
+    Tm = np.zeros(K.shape[:-2] + (dZ, dZ))
+    Tm[..., np.arange(dZ), np.arange(dZ)] = 1.0
+    Tm[..., dX:dXU, :dX] = K
+    c0 = np.zeros(k.shape[:-1] + (dZ,))
+    c0[..., dX:dXU] = k
+    Fm_r, fv_r, Cm_r, cv_r, _ = affine_substitution(Tm, c0, Fm, fv, Cm, cv)
+    return Fm_r, fv_r, lqr.sym(Cm_r), cv_r
 
 
 def _prepare(dynamics: Any, Cm: np.ndarray, cv: np.ndarray, reference: Any) -> _Problem:
@@ -229,14 +269,14 @@ def _prepare(dynamics: Any, Cm: np.ndarray, cv: np.ndarray, reference: Any) -> _
                 f"game C-step: {name} is not finite for condition {int(np.flatnonzero(bad)[0])}"
             )
     Kr, kr, Pr = flat(Kr, (T, dU, dX)), flat(kr, (T, dU)), flat(Pr, (T, dU, dU))
-    PKLm_xu, PKLv_xu = _kl_terms(Kr, kr, Pr)
-    dXU = dX + dU
-    PKLm = np.zeros((B, T, dZ, dZ))
-    PKLm[..., :dXU, :dXU] = PKLm_xu
-    PKLv = np.zeros((B, T, dZ))
-    PKLv[..., :dXU] = PKLv_xu
-    return _Problem(**arrays, Kr=Kr, kr=kr, Pr=Pr, PKLm=PKLm, PKLv=PKLv,
-                    lead=lead, T=T, dX=dX, dU=dU, dV=dV)
+    # The backward passes run relative to the reference (u = Kr x + kr + du), where the KL term
+    # is 0.5 du' Pr du; the u gains are mapped back to absolute coordinates afterwards.
+    Fm_r, fv_r, Cm_r, cv_r = _relative_coordinates(Kr, kr, arrays["Fm"], arrays["fv"],
+                                                   arrays["Cm"], arrays["cv"])
+    PKLm_r = np.zeros((B, T, dZ, dZ))
+    PKLm_r[..., dX:dX + dU, dX:dX + dU] = Pr
+    return _Problem(**arrays, Kr=Kr, kr=kr, Pr=Pr, Fm_r=Fm_r, fv_r=fv_r, Cm_r=Cm_r, cv_r=cv_r,
+                    PKLm_r=PKLm_r, lead=lead, T=T, dX=dX, dU=dU, dV=dV)
 
 
 def game_augmented_cost(
@@ -270,12 +310,20 @@ def game_augmented_cost(
 
 
 # ---------------------------------------------------------------------- one pass at given etas
-def _game_pass(p: _Problem, idx: np.ndarray, eta: np.ndarray, omega: float) -> GameResult:
-    """``game_backward`` on the augmented cost of entries idx [b] at multipliers eta [b]."""
+def _game_pass(p: _Problem, idx: np.ndarray, eta: np.ndarray, omega: float
+               ) -> tuple[GameResult, np.ndarray, np.ndarray]:
+    """``game_backward`` on the augmented cost of entries idx [b] at multipliers eta [b].
+
+    The pass runs in the coordinates relative to the reference (``_relative_coordinates``).
+    Returns (the pass, whose Ku, ku are the changes du = Ku x + ku to the reference's action;
+    the u player's gains Kr + Ku [b, T, dU, dX] and kr + ku [b, T, dU] in absolute coordinates).
+    The v player's gains Kv, kv are the same in both coordinates.
+    """
     e = eta[:, None, None, None]
-    fCm = (p.Cm[idx] + e * p.PKLm[idx]) / (e + omega)
-    fcv = (p.cv[idx] + e[..., 0] * p.PKLv[idx]) / (e[..., 0] + omega)
-    return game_backward(p.Fm[idx], p.fv[idx], fCm, fcv, p.dU)
+    fCm = (p.Cm_r[idx] + e * p.PKLm_r[idx]) / (e + omega)
+    fcv = p.cv_r[idx] / (e[..., 0] + omega)
+    game = game_backward(p.Fm_r[idx], p.fv_r[idx], fCm, fcv, p.dU)
+    return game, p.Kr[idx] + game.Ku, p.kr[idx] + game.ku
 
 
 def _classify(u_ok: np.ndarray, v_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -371,7 +419,7 @@ def game_step_at_eta(
     B = int(np.prod(p.lead, dtype=int))
     idx = np.arange(B)
     eta_f = np.broadcast_to(np.asarray(eta, dtype=np.float64), p.lead).reshape(B)
-    game = _game_pass(p, idx, eta_f, config.max_ent_weight)
+    game, Ku_abs, ku_abs = _game_pass(p, idx, eta_f, config.max_ent_weight)
     ok = game.bounded_all
     Sv = np.broadcast_to(config.adversary_covar * np.eye(p.dV), (B, p.T, p.dV, p.dV))
     K, k, S, chol, Kv, kv = _reference_pair(p, idx)
@@ -379,7 +427,7 @@ def game_step_at_eta(
     if ok.any():
         chol[ok] = _u_precision_chol(p, game.Qtt[ok], config.u_covariance == "schur")
         S[ok] = _precision_to_covar(chol[ok])
-        K[ok], k[ok], Kv[ok], kv[ok] = game.Ku[ok], game.ku[ok], game.Kv[ok], game.kv[ok]
+        K[ok], k[ok], Kv[ok], kv[ok] = Ku_abs[ok], ku_abs[ok], game.Kv[ok], game.kv[ok]
     mu, sigma, kl = _closed_loop(p, idx, K, k, S, chol, Kv, kv, Sv)
     kl = np.where(ok, kl, 0.0)
 
@@ -481,11 +529,11 @@ def kl_constrained_game_step(
         chol = np.broadcast_to(np.eye(dU), (n, T, dU, dU)).copy()
         todo = np.arange(n)
         while True:
-            game = _game_pass(p, idx[todo], eta_i[todo], omega)
+            game, Ku_abs, ku_abs = _game_pass(p, idx[todo], eta_i[todo], omega)
             u_bad, v_bad = _classify(game.u_ok, game.v_ok)
             ok = ~u_bad & ~v_bad
             good = todo[ok]
-            Ku[good], ku[good], Kv[good], kv[good] = game.Ku[ok], game.ku[ok], game.Kv[ok], game.kv[ok]
+            Ku[good], ku[good], Kv[good], kv[good] = Ku_abs[ok], ku_abs[ok], game.Kv[ok], game.kv[ok]
             if ok.any():
                 chol[good] = _u_precision_chol(p, game.Qtt[ok], schur)
             v_fail[todo[v_bad]] = True

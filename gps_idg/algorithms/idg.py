@@ -36,11 +36,13 @@ convex in u for every v and strictly concave in v for every u, which implies S_u
 so min_u max_v and max_v min_u agree and the point above is the unique saddle point. (For the
 min-max order alone, Qvv < 0 and S_u > 0 would suffice; for max-min, Quu > 0 and S_v < 0.)
 ``v_ok`` is the maximiser's condition Qvv < 0 (the adversary's problem is bounded), ``u_ok``
-the minimiser's Quu > 0, ``bounded = u_ok & v_ok``.
+the minimiser's Quu > 0, both on the unregularised blocks; ``bounded = u_ok & v_ok & solved``.
 
-Regularisation adds +mu_u I to Quu and -mu_v I to Qvv in the solve (and the checks). The value
-uses the unregularised blocks with the gains actually returned, so it is the exact value of that
-policy pair:
+Regularisation adds +mu_u I to Quu and -mu_v I to Qvv in the solve only: ``solved`` says that
+the regularised solve went through (Quu + mu_u I > 0, Qvv - mu_v I < 0, S_u + mu_u I > 0), the
+saddle flags stay those of the unregularised Q (a regulariser can make Qvv - mu_v I < 0 where
+the game has no saddle). The value uses the unregularised blocks with the gains actually
+returned, so it is the exact value of that policy pair:
 
     Vxx = Qxx + Ku'Quu Ku + Kv'Qvv Kv + Ku'Qux + Qxu Ku + Kv'Qvx + Qxv Kv + Ku'Quv Kv + Kv'Qvu Ku
     Vx  = Qx + Ku'Qu + Kv'Qv + Ku'Quu ku + Kv'Qvv kv + Qxu ku + Qxv kv + Ku'Quv kv + Kv'Qvu ku
@@ -69,6 +71,7 @@ from gps_idg.algorithms.lqr import (
     _terminal_values,
     _value_constants,
     lqr_backward,
+    sym,
 )
 
 __all__ = ["GameResult", "game_backward", "critical_gamma", "CriticalGamma", "closed_loop_hinf_sq"]
@@ -94,9 +97,14 @@ class GameResult:
     Vx: np.ndarray
     """Game value gradients [..., T+1, dX]."""
     u_ok: np.ndarray
-    """[..., T] bool: Quu + mu_u I positive definite."""
+    """[..., T] bool: Quu positive definite (unregularised, whatever mu_u)."""
     v_ok: np.ndarray
-    """[..., T] bool: Qvv - mu_v I negative definite (the adversary's stage problem is bounded)."""
+    """[..., T] bool: Qvv negative definite (unregularised, whatever mu_v: the adversary's stage
+    problem is bounded)."""
+    solved: np.ndarray
+    """[..., T] bool: the regularised solve went through (Quu + mu_u I > 0, Qvv - mu_v I < 0,
+    S_u + mu_u I > 0); where False both players' gains are zero. With mu_u = mu_v = 0 it is
+    ``u_ok & v_ok`` (up to rounding in S_u)."""
     mu_u: float
     """Regulariser added to Quu."""
     mu_v: float
@@ -106,19 +114,26 @@ class GameResult:
     fv: np.ndarray
     """The input dynamics offsets [..., T, dX]."""
     Cm: np.ndarray
-    """The input cost Hessians [..., T, dX+dW, dX+dW]."""
+    """The input cost Hessians [..., T, dX+dW, dX+dW], as given (the pass and Qtt use sym(Cm))."""
     cv: np.ndarray
     """The input cost gradients [..., T, dX+dW]."""
 
     @property
     def bounded(self) -> np.ndarray:
-        """[..., T] bool: the saddle point exists at that step (u_ok and v_ok)."""
-        return self.u_ok & self.v_ok
+        """[..., T] bool: the unregularised stage game of this pass has its saddle point at that
+        step (u_ok and v_ok), and the solve went through (solved)."""
+        return self.u_ok & self.v_ok & self.solved
 
     @property
     def bounded_all(self) -> np.ndarray:
-        """[...] bool: the saddle point exists at every step (the result is a valid solution)."""
+        """[...] bool: a saddle at every step; with mu_u = mu_v = 0 the result is then the
+        game's solution. (A regularised pass can be ``solved_all`` without being bounded.)"""
         return np.all(self.bounded, axis=-1)
+
+    @property
+    def solved_all(self) -> np.ndarray:
+        """[...] bool: the regularised solve went through at every step (gains everywhere)."""
+        return np.all(self.solved, axis=-1)
 
     @property
     def K(self) -> np.ndarray:
@@ -132,7 +147,7 @@ class GameResult:
 
     @functools.cached_property
     def _q(self) -> tuple[np.ndarray, np.ndarray]:
-        return _q_all((self.Fm, self.fv, self.Cm, self.cv), self.Vxx, self.Vx)
+        return _q_all((self.Fm, self.fv, sym(self.Cm), self.cv), self.Vxx, self.Vx)
 
     @property
     def Qtt(self) -> np.ndarray:
@@ -179,27 +194,31 @@ def game_backward(
 
     Args:
       Fm: dynamics [..., T, dX, dX+dU+dV]; fv: offsets [..., T, dX].
-      Cm: stage cost Hessians [..., T, dZ, dZ], symmetric (not checked); cv: gradients [..., T, dZ].
+      Cm: stage cost Hessians [..., T, dZ, dZ] (only ``lqr.sym(Cm)`` enters, as in
+        ``lqr_backward``); cv: gradients [..., T, dZ].
       dU: size of the minimiser's control; dV = dZ - dX - dU >= 1.
-      mu_u, mu_v: >= 0; Quu + mu_u I and Qvv - mu_v I are used in the solve.
+      mu_u, mu_v: >= 0; Quu + mu_u I and Qvv - mu_v I are used in the solve (``solved``); the
+        saddle flags ``u_ok``, ``v_ok`` are those of the unregularised Quu, Qvv.
       Vxx_final, Vx_final: terminal value [..., dX, dX], [..., dX] (default zero).
       backend: "compiled" (default: ``kernels.game_pass``) or "numpy" (the same recursion in
         batched numpy calls; the reference the tests compare against).
 
     Returns:
-      GameResult. At steps where the saddle condition fails (``bounded`` False), both players'
+      GameResult. At steps where the (regularised) solve fails (``solved`` False), both players'
       gains are set to zero there (the value is then that of u = 0, v = 0 at that step, so the
-      pass runs on with finite numbers); the result of that batch entry is not a solution
-      (``bounded_all`` False). Nothing is raised.
+      pass runs on with finite numbers). A batch entry is the game's solution where mu_u = mu_v
+      = 0 and ``bounded_all``; with a regulariser, ``bounded_all`` still reports the saddle
+      condition of the unregularised blocks. Nothing is raised.
 
     Implementation (the Schur-complement solution, by elimination): with Lv Lv' = -Qvv~ and
     Yv = Lv^-1 [Qvx Qv], the maximised Q in (u, x) has u rows R~u = [Qux Qu] + Yv_u' Yv and
     Hessian S_u = Quu~ + Yv_u'Yv_u (Yv_u = Lv^-1 Qvu); with Lu Lu' = S_u and Yu = Lu^-1 R~u:
     [Ku ku] = -Lu^-T Yu, [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv), and Vxx = Qxx + Yv_x'Yv_x -
-    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three Cholesky factorisations per step (Quu~ for
-    the check, -Qvv~ and S_u with their inverses); the numpy backend does each as one batched
-    LAPACK call (``lqr._CholWithInverse``), the compiled one runs the whole recursion in one
-    kernel call.
+    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three Cholesky factorisations per step (Quu for
+    the check, -Qvv~ and S_u~ with their inverses), and with a regulariser the checks of both
+    the unregularised blocks (the flags) and the regularised ones (the solve); the numpy backend
+    does each as one batched LAPACK call (``lqr._CholWithInverse``), the compiled one runs the
+    whole recursion in one kernel call.
     """
     if backend not in ("compiled", "numpy"):
         raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
@@ -221,17 +240,19 @@ def game_backward(
     if backend == "compiled":
         Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
         out = kernels.game_pass(Fm_b, fv_b, Cm_b, cv_b, dU, mu_u, mu_v, Vxx_T, Vx_T)
-        Kw, kw, Vxx, Vx, u_ok, v_ok = (a.reshape(lead + a.shape[1:]) for a in out)
+        Kw, kw, Vxx, Vx, u_ok, v_ok, solved = (a.reshape(lead + a.shape[1:]) for a in out)
         return GameResult(
             Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:], Vxx=Vxx,
-            Vx=Vx, u_ok=u_ok, v_ok=v_ok, mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm_o, fv=fv_o,
-            Cm=Cm_o, cv=cv_o,
+            Vx=Vx, u_ok=u_ok, v_ok=v_ok, solved=solved, mu_u=float(mu_u), mu_v=float(mu_v),
+            Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
         )
     Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
+    Cm_b = sym(Cm_b)
     Kw = np.empty((T, B, dW, dX))
     kw = np.empty((T, B, dW))
     u_ok = np.ones((T, B), dtype=bool)
     v_ok = np.ones((T, B), dtype=bool)
+    solved = np.ones((T, B), dtype=bool)
     chol_v = _CholWithInverse(B, dV, sign=-1.0, shift=mu_v)  # -Qvv + mu_v I
     chol_u = _CholWithInverse(B, dU, shift=mu_u)  # S_u + mu_u I
     eye_u = float(mu_u) * np.eye(dU)
@@ -242,8 +263,14 @@ def game_backward(
 
     for t in range(T - 1, -1, -1):
         Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[t + 1], Vx[t + 1])
-        _, ok_u = _safe_cholesky(Qzz[:, iu, iu] + eye_u if mu_u else Qzz[:, iu, iu])
+        # The saddle flags on the unregularised blocks, the solve on the regularised ones.
+        _, u_ok[t] = _safe_cholesky(Qzz[:, iu, iu])
+        ok_u = u_ok[t] | _safe_cholesky(Qzz[:, iu, iu] + eye_u)[1] if mu_u else u_ok[t].copy()
         _, Lvit, ok_v = chol_v(Qzz[:, iv, iv])
+        if mu_v:
+            _, v_ok[t] = _safe_cholesky(-Qzz[:, iv, iv])
+        elif ok_v is not None:
+            v_ok[t] = ok_v
         Yv = np.swapaxes(Lvit, -1, -2) @ np.concatenate([Qzz[:, iv, :], qz[:, iv]], axis=-1)
         Yvu = Yv[:, :, iu]
         Ru = np.concatenate([Qzz[:, iu, :], qz[:, iu]], axis=-1)
@@ -258,11 +285,10 @@ def game_backward(
         kw[t, :, dU:] = Wv[:, :, n]
         ok = ok_u
         if ok_v is not None:
-            v_ok[t] = ok_v
             ok = ok & ok_v
         if ok_s is not None:
             ok = ok & ok_s
-        u_ok[t] = ok_u
+        solved[t] = ok
         if not ok.all():
             Kw[t, ~ok] = 0.0
             kw[t, ~ok] = 0.0
@@ -280,7 +306,8 @@ def game_backward(
     return GameResult(
         Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:],
         Vxx=_batch_major(Vxx, lead), Vx=_batch_major(Vx, lead), u_ok=_batch_major(u_ok, lead),
-        v_ok=_batch_major(v_ok, lead), mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
+        v_ok=_batch_major(v_ok, lead), solved=_batch_major(solved, lead), mu_u=float(mu_u),
+        mu_v=float(mu_v), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
     )
 
 

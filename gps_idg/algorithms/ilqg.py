@@ -25,8 +25,9 @@ forward pass rolls out the real model with
 for alpha in ``alphas`` (backtracking, largest first), and accepts the first step whose actual
 over expected change of J, z = (J_hat - J) / (alpha dV0 + alpha^2 dV1), exceeds ``c_accept``
 (the backward pass's ``dV``; for the game it includes the u-v cross term that the seed paper
-omits). A failed backward pass (Q_uu not PD, or for the game the saddle condition failing) or a
-failed line search increases mu; an accepted step decreases it. Schedules:
+omits). A failed backward pass (Q_uu + mu I not PD; for the game, the regularised solve of
+``GameResult.solved`` failing) or a failed line search increases mu; an accepted step decreases
+it. Schedules:
 
 - ``tassa`` (Tassa, Erez & Todorov 2012): increase delta <- max(delta0, delta delta0),
   mu <- max(mu_min, mu delta); decrease delta <- min(1/delta0, delta / delta0),
@@ -35,8 +36,12 @@ failed line search increases mu; an accepted step decreases it. Schedules:
   starting from mu = rho0 = 1.
 
 The iteration stops (converged) when an accepted step changes J by less than ``tol_rel`` |J|,
-or when the feedforward is small: mean_t max_i |k_t,i| / (|u_t,i| + 1) < ``tol_grad`` (both
-players' feedforward for iDG). It stops unconverged at ``max_iter`` or when mu exceeds ``mu_max``.
+or when the feedforward is small, mean_t max_i |k_t,i| / (|u_t,i| + 1) < ``tol_grad`` (both
+players' feedforward for iDG), while the regulariser is small too, mu < ``mu_stop`` (Tassa's
+rule: at a large mu the feedforward is small because of mu, not because the trajectory is
+stationary). It stops unconverged at ``max_iter`` or when mu exceeds ``mu_max``. iDG counts as
+converged only if the unregularised game at the final trajectory has its saddle point at every
+step (``TrajOptResult.saddle``): a regularised pass solves games without one.
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ from scipy.ndimage import gaussian_filter1d
 from gps_idg.algorithms.costs import TrajectoryCost
 from gps_idg.algorithms.idg import GameResult, game_backward
 from gps_idg.algorithms.lqr import LQRResult, lqr_backward
+from gps_idg.errors import require
 
 __all__ = [
     "Model",
@@ -65,6 +71,10 @@ __all__ = [
 ]
 
 _DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
+_STEP_DIVERGED = (ArithmeticError, RuntimeError)
+"""What a model's step may raise at a line-search candidate to say it diverged (dm_control's
+PhysicsError, which `GpsEnvironment.step_state` raises where MuJoCo warns, is a RuntimeError):
+the candidate is rejected like one with a non-finite cost. At the initial trajectory it propagates."""
 
 StepFn = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
 LinearizeFn = Callable[
@@ -148,7 +158,7 @@ class TrajOptConfig:
     tol_rel: float = 1e-7
     """Stop when an accepted step changes J by less than tol_rel * |J|."""
     tol_grad: float = 1e-5
-    """Stop when mean_t max_i |k_t,i| / (|u_t,i| + 1) falls below this."""
+    """Stop when mean_t max_i |k_t,i| / (|u_t,i| + 1) falls below this (with mu < mu_stop)."""
     alphas: tuple[float, ...] = tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
     """Line-search step sizes, tried in order (backtracking)."""
     c_accept: float = 0.5
@@ -161,6 +171,8 @@ class TrajOptConfig:
     """Smallest nonzero regulariser."""
     mu_max: float = 1e10
     """Give up when the regulariser exceeds this."""
+    mu_stop: float = 1e-5
+    """The tol_grad stop needs mu below this (Tassa's value); larger mu shrink the feedforward."""
     delta0: float = 2.0
     """Tassa schedule: minimal factor of change of mu."""
     paper_increase: float = 1.1
@@ -169,6 +181,24 @@ class TrajOptConfig:
     """Paper schedule: factor on an accepted step."""
     keep_history: bool = False
     """Keep the accepted trajectories of every iteration in the result."""
+
+    def __post_init__(self) -> None:
+        require(self.max_iter >= 1, "max_iter", f"must be >= 1, got {self.max_iter}")
+        require(self.tol_rel >= 0, "tol_rel", f"must be >= 0, got {self.tol_rel}")
+        require(self.tol_grad >= 0, "tol_grad", f"must be >= 0, got {self.tol_grad}")
+        require(len(self.alphas) > 0 and all(0 < a <= 1 for a in self.alphas), "alphas",
+                f"must be one or more step sizes in (0, 1], got {self.alphas}")
+        require(0 <= self.c_accept < 1, "c_accept", f"must lie in [0, 1), got {self.c_accept}")
+        require(self.schedule in ("tassa", "paper"), "schedule",
+                f"must be 'tassa' or 'paper', got {self.schedule!r}")
+        require(self.mu_min > 0, "mu_min", f"must be > 0, got {self.mu_min}")
+        require(self.mu_stop >= 0, "mu_stop", f"must be >= 0, got {self.mu_stop}")
+        require(self.mu_max > self.mu_min, "mu_max", f"must be > mu_min ({self.mu_min}), got {self.mu_max}")
+        require(0 <= self.mu_init <= self.mu_max, "mu_init",
+                f"must lie in [0, mu_max = {self.mu_max}], got {self.mu_init}")
+        require(self.delta0 > 1, "delta0", f"must be > 1, got {self.delta0}")
+        require(self.paper_increase > 1, "paper_increase", f"must be > 1, got {self.paper_increase}")
+        require(0 < self.paper_decrease < 1, "paper_decrease", f"must lie in (0, 1), got {self.paper_decrease}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,13 +230,14 @@ class TrajOptResult:
     backward_failures: int
     """Backward passes rejected (not PD / no saddle) over the run."""
     converged: bool
-    """A stopping tolerance was met."""
+    """A stopping tolerance was met (idg: and ``saddle`` holds at every step)."""
     reason: str
     """Why the iteration stopped."""
     saddle: np.ndarray | None = None
     """idg: [T] bool, the saddle condition (Q_uu > 0, Q_vv < 0) of the unregularised backward
     pass at the final trajectory; all True means a local saddle point of the game, any False
-    that the adversary's local problem is unbounded there (gamma below critical). None for ilqg."""
+    that the adversary's local problem is unbounded there (gamma below critical), and then
+    ``converged`` is False. None for ilqg."""
     history: tuple[tuple[np.ndarray, np.ndarray, np.ndarray | None], ...] = ()
     """(xs, us, vs) after each iteration, index 0 the initial one (``keep_history``)."""
 
@@ -316,7 +347,7 @@ def _optimise(
             if game:
                 bw = game_backward(Fm, zero_fv, Cm, cv, dU, mu_u=sched.mu, mu_v=sched.mu,
                                    Vxx_final=fin.lxx, Vx_final=fin.lx)
-                ok = bool(bw.bounded_all)
+                ok = bool(bw.solved_all)  # the regularised solve; the saddle is checked at the end
             else:
                 bw = lqr_backward(Fm, zero_fv, Cm, cv, reg=sched.mu, Vxx_final=fin.lxx,
                                   Vx_final=fin.lx)
@@ -340,7 +371,7 @@ def _optimise(
             Ku, ku, Kv, kv = bw.K, bw.k, None, None
             kk, ww = ku, us
         gnorm = float(np.mean(np.max(np.abs(kk) / (np.abs(ww) + 1.0), axis=-1)))
-        if gnorm < cfg.tol_grad:
+        if gnorm < cfg.tol_grad and sched.mu < cfg.mu_stop:
             mus.append(sched.mu)
             alphas.append(0.0)
             costs.append(J)
@@ -368,7 +399,14 @@ def _optimise(
                         and (vn is None or np.abs(vn[t]).max() < _DIVERGED)):
                     finite = False  # diverged (or NaN): do not feed such actions to the model
                     break
-                xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
+                try:
+                    xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
+                except _STEP_DIVERGED:  # the model refused the step (a simulator's PhysicsError)
+                    finite = False
+                    break
+                if not np.isfinite(xn[t + 1]).all():
+                    finite = False
+                    break
             if not finite:
                 continue
             with np.errstate(over="ignore", invalid="ignore"):
@@ -414,6 +452,9 @@ def _optimise(
         plain = game_backward(Fm, np.zeros((T, dX)), Cm, cv, dU, Vxx_final=fin.lxx,
                               Vx_final=fin.lx)
         saddle = plain.bounded
+        if converged and not saddle.all():
+            converged = False
+            reason += f"; no saddle at {int((~saddle).sum())} of {T} steps of the final trajectory"
     if backward is None:
         K = np.zeros((T, dU, dX))
         Kv_out = np.zeros((T, dV, dX)) if game else None

@@ -28,8 +28,9 @@ Within one layout a problem's result does not depend on the batch it is solved i
 bit); the two layouts sum in different orders and agree to rounding (about 1e-15 relative).
 
 A Cholesky factorisation fails at a pivot that is not > 0, NaN included (LAPACK's ``potrf``
-as numpy calls it lets a NaN pivot through). Only the lower triangle of each cost Hessian is
-read.
+as numpy calls it lets a NaN pivot through). A cost Hessian enters through its symmetric part:
+the kernels form the lower triangle of (Cm + Cm') / 2 as they read Cm (for a symmetric Cm that
+is Cm itself, bit for bit), so no symmetrised copy of the inputs is made.
 
 Each kernel compiles on first use (a few seconds) and is cached on disk (numba ``cache=True``,
 in ``__pycache__`` or, where that is not writable, numba's user cache directory); later
@@ -73,8 +74,8 @@ def _columns(k, last):
 
 @njit(**_INLINE)
 def _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c):
-    """Step t of the problems bs [W] into the lane buffers F [dX, n, W], f, C (lower triangle),
-    c; the lane index innermost, so the writes are contiguous."""
+    """Step t of the problems bs [W] into the lane buffers F [dX, n, W], f, C (lower triangle of
+    the symmetric part of Cm), c; the lane index innermost, so the writes are contiguous."""
     W = F.shape[-1]
     dX, n = F.shape[0], F.shape[1]
     for i in range(dX):
@@ -88,7 +89,7 @@ def _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c):
             c[i, lane] = cv[bs[lane], t, i]
         for j in range(i + 1):
             for lane in range(W):
-                C[i, j, lane] = Cm[bs[lane], t, i, j]
+                C[i, j, lane] = 0.5 * (Cm[bs[lane], t, i, j] + Cm[bs[lane], t, j, i])
 
 
 @njit(**_INLINE)
@@ -96,7 +97,7 @@ def _q_lanes(F, f, C, c, V, v, P, Vf, Q):
     """Augmented Q [n+1, n+1, W] of one step, lane by lane: Q[:n, :n] = C + F' V F (symmetric),
     Q[:n, n] = Q[n, :n] = c + F' (v + V f); Q[n, n] is not touched.
 
-    F [dX, n, W], f [dX, W], C [n, n, W] (lower triangle read), c [n, W], V [dX, dX, W]
+    F [dX, n, W], f [dX, W], C [n, n, W] (lower triangle read: sym(Cm)), c [n, W], V [dX, dX, W]
     (symmetric), v [dX, W]; scratch P [dX, n, W] = V F and Vf [dX, W] = v + V f. The sums run
     four terms at a time, which quarters the loads and stores of P and Q.
     """
@@ -401,18 +402,20 @@ def _lqr_lanes(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok):
 
 
 @njit(**_JIT)
-def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
+def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, solved):
     """Zero-sum LQ game backward pass of the lane groups (``idg.game_backward``'s recursion).
 
     z = [x; u; v] with dU minimiser and dV = n - dX - dU maximiser inputs. In: as
     ``_lqr_lanes`` plus mu_u, mu_v. Out: V, v at t < T, G [g, T, dU+dV, dX+1, W] =
-    [[Ku ku]; [Kv kv]], oku [g, T, W] (Quu + mu_u I > 0), okv (Qvv - mu_v I < 0). By
-    elimination: Lv Lv' = -(Qvv - mu_v I), Yv = Lv^-1 Q_v[x u 1]; the v-maximised u rows
-    Ru = Q_u[x u 1] + Yv_u'Yv; Lu Lu' = Ru_u + mu_u I, Yu = Lu^-1 Ru[x 1]; [Ku ku] = -Lu^-T Yu,
+    [[Ku ku]; [Kv kv]], the saddle flags of the unregularised Q: oku [g, T, W] (Quu > 0), okv
+    (Qvv < 0), and solved [g, T, W]: the regularised solve went through (Quu + mu_u I > 0,
+    Qvv - mu_v I < 0 and S_u + mu_u I > 0). By elimination: Lv Lv' = -(Qvv - mu_v I),
+    Yv = Lv^-1 Q_v[x u 1]; the v-maximised u rows Ru = Q_u[x u 1] + Yv_u'Yv;
+    Lu Lu' = Ru_u + mu_u I, Yu = Lu^-1 Ru[x 1]; [Ku ku] = -Lu^-T Yu,
     [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv[x 1]); the value is Qxx + Yv_x'Yv_x - Yu_x'Yu_x (and the
     same for q) when mu_u = mu_v = 0, otherwise the exact value of the gains under the
-    unregularised Q. Where a factorisation fails, both players' gains are zero and the value is
-    that of w = 0.
+    unregularised Q. Where the solve fails (solved False), both players' gains are zero and the
+    value is that of w = 0.
     """
     B, T, dX, n = Fm.shape
     groups, W = V.shape[0], V.shape[-1]
@@ -436,6 +439,7 @@ def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
     Tv = np.empty((dV, dX + 1, W))
     N = np.empty((dU + dV, dX + 1, W))
     ok = np.empty(W, dtype=np.bool_)
+    ok_v = np.empty(W, dtype=np.bool_)
     s = np.empty(W)
     cols_v = _columns(dX + dU, n)  # x, u and constant columns of Q
     cols_u = _columns(dX, dX + dU)  # x and constant columns of Ru and Yv
@@ -447,10 +451,21 @@ def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
             Gt = G[g, t]
             _gather_lanes(Fm, fv, Cm, cv, bs, t, F, f, C, c)
             _q_lanes(F, f, C, c, V[g, t + 1], v[g, t + 1], P, Vf, Q)
+            # The saddle flags, on the unregularised blocks.
             oku[g, t, :] = True
             okv[g, t, :] = True
-            _chol_lanes(Q, dX, dX, dU, 1.0, mu_u, Lc, oku[g, t], s)
-            _chol_lanes(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv, okv[g, t], s)
+            _chol_lanes(Q, dX, dX, dU, 1.0, 0.0, Lc, oku[g, t], s)
+            _chol_lanes(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv, okv[g, t], s)
+            for lane in range(W):
+                ok[lane] = oku[g, t, lane]
+                ok_v[lane] = okv[g, t, lane]
+            # The solve, on the regularised ones (Lv then holds the factor of -(Qvv - mu_v I)).
+            if mu_u != 0.0:
+                ok[:] = True
+                _chol_lanes(Q, dX, dX, dU, 1.0, mu_u, Lc, ok, s)
+            if mu_v != 0.0:
+                ok_v[:] = True
+                _chol_lanes(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv, ok_v, s)
             _inv_lanes(Lv, Lvi)
             _forward_lanes(Lvi, Q, dX + dU, cols_v, Yv)
             for i in range(dU):
@@ -461,8 +476,10 @@ def _game_lanes(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv):
                         for lane in range(W):
                             Ru[i, jj, lane] += Yv[r, dX + i, lane] * Yv[r, jj, lane]
             for lane in range(W):
-                ok[lane] = oku[g, t, lane] and okv[g, t, lane]
+                ok[lane] = ok[lane] and ok_v[lane]
             _chol_lanes(Ru, 0, dX, dU, 1.0, mu_u, Lu, ok, s)
+            for lane in range(W):
+                solved[g, t, lane] = ok[lane]
             _inv_lanes(Lu, Lui)
             _forward_lanes(Lui, Ru, 0, cols_u, Yu)
             Gu = Gt[:dU]
@@ -518,7 +535,7 @@ def _q_rows(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q):
     for i in range(n):
         Q[i, n] = cv[b, t, i]
         for j in range(i + 1):
-            Q[i, j] = Cm[b, t, i, j]
+            Q[i, j] = 0.5 * (Cm[b, t, i, j] + Cm[b, t, j, i])
     a = 0
     while a + 3 < dX:
         for i in range(n):
@@ -556,7 +573,7 @@ def _q_rows_blas(F, f, C, c, V, v, Q):
     for i in range(n):
         Q[i, n] = q[i]
         for j in range(i + 1):
-            Q[i, j] = C[i, j] + X[i, j]
+            Q[i, j] = 0.5 * (C[i, j] + C[j, i]) + X[i, j]
     _mirror_q_rows(Q)
 
 
@@ -771,9 +788,9 @@ def _lqr_rows(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
 
 
 @njit(**_JIT)
-def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, blas):
+def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solved, blas):
     """``_game_lanes`` one problem at a time, on batch-major arrays (see ``_lqr_rows``):
-    Gout [B, T, dU+dV, dX+1], oku, okv [B, T]."""
+    Gout [B, T, dU+dV, dX+1], oku, okv, solved [B, T]."""
     B, T, dX, n = Fm.shape
     dV = n - dX - dU
     P = np.empty((dX, n))
@@ -801,11 +818,17 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, blas)
         _load_rows(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
             _q_rows_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
-            u_ok = _chol_rows(Q, dX, dX, dU, 1.0, mu_u, Lc)
-            v_ok = _chol_rows(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv)
+            # The saddle flags on the unregularised blocks; the solve on the regularised ones
+            # (Lv then holds the factor of -(Qvv - mu_v I)).
+            u_ok = _chol_rows(Q, dX, dX, dU, 1.0, 0.0, Lc)
+            v_ok = _chol_rows(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv)
             oku[b, t] = u_ok
             okv[b, t] = v_ok
-            good = u_ok and v_ok
+            good_u = u_ok or (mu_u != 0.0 and _chol_rows(Q, dX, dX, dU, 1.0, mu_u, Lc))
+            good_v = v_ok
+            if mu_v != 0.0:
+                good_v = _chol_rows(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv)
+            good = good_u and good_v
             if good:
                 _inv_rows(Lv, Lvi)
                 _forward_rows(Lvi, Q, dX + dU, cols_v, Yv)
@@ -817,6 +840,7 @@ def _game_rows(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, blas)
                         for jj in range(dX + dU + 1):
                             Ru[i, jj] += w * Yv[r, jj]
                 good = _chol_rows(Ru, 0, dX, dU, 1.0, mu_u, Lu)
+            solved[b, t] = good
             if good:
                 _inv_rows(Lu, Lui)
                 _forward_rows(Lui, Ru, 0, cols_u, Yu)
@@ -881,8 +905,9 @@ class LQRPass(tuple):
 
 
 class GamePass(tuple):
-    """(Kw [B, T, dW, dX], kw [B, T, dW], Vxx, Vx, u_ok [B, T], v_ok [B, T]): ``game_pass``'s
-    output, Kw = [Ku; Kv] and kw = [ku; kv]."""
+    """(Kw [B, T, dW, dX], kw [B, T, dW], Vxx, Vx, u_ok [B, T], v_ok [B, T], solved [B, T]):
+    ``game_pass``'s output, Kw = [Ku; Kv] and kw = [ku; kv]; u_ok, v_ok on the unregularised
+    Q, solved the regularised solve (``_game_lanes``)."""
 
 
 def _prepare(Fm, fv, Cm, cv, Vxx_T, Vx_T):
@@ -938,14 +963,16 @@ def game_pass(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vxx_T, Vx_T) -> GamePass:
         G = np.empty((B, T, dW, dX + 1))
         oku = np.empty((B, T), dtype=bool)
         okv = np.empty((B, T), dtype=bool)
-        _game_rows(*inputs, int(dU), float(mu_u), float(mu_v), V, v, G, oku, okv,
+        solved = np.empty((B, T), dtype=bool)
+        _game_rows(*inputs, int(dU), float(mu_u), float(mu_v), V, v, G, oku, okv, solved,
                    dX >= BLAS_MIN_DX)
-        return GamePass((G[..., :dX], G[..., dX], V, v, oku, okv))
+        return GamePass((G[..., :dX], G[..., dX], V, v, oku, okv, solved))
     groups, W = lanes
     G = np.empty((groups, T, dW, dX + 1, W))
     oku = np.empty((groups, T, W), dtype=bool)
     okv = np.empty((groups, T, W), dtype=bool)
-    _game_lanes(*inputs, int(dU), float(mu_u), float(mu_v), V, v, G, oku, okv)
+    solved = np.empty((groups, T, W), dtype=bool)
+    _game_lanes(*inputs, int(dU), float(mu_u), float(mu_v), V, v, G, oku, okv, solved)
     G = _from_lanes(G, B)
     return GamePass((G[..., :dX], G[..., dX], _from_lanes(V, B), _from_lanes(v, B),
-                     _from_lanes(oku, B), _from_lanes(okv, B)))
+                     _from_lanes(oku, B), _from_lanes(okv, B), _from_lanes(solved, B)))

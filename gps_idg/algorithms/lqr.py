@@ -122,7 +122,7 @@ class LQRResult:
     fv: np.ndarray
     """The input dynamics offsets [..., T, dX]."""
     Cm: np.ndarray
-    """The input cost Hessians [..., T, dX+dW, dX+dW]."""
+    """The input cost Hessians [..., T, dX+dW, dX+dW], as given (the pass and Qtt use sym(Cm))."""
     cv: np.ndarray
     """The input cost gradients [..., T, dX+dW]."""
 
@@ -143,7 +143,7 @@ class LQRResult:
 
     @functools.cached_property
     def _q(self) -> tuple[np.ndarray, np.ndarray]:
-        return _q_all((self.Fm, self.fv, self.Cm, self.cv), self.Vxx, self.Vx)
+        return _q_all((self.Fm, self.fv, sym(self.Cm), self.cv), self.Vxx, self.Vx)
 
     @property
     def Qtt(self) -> np.ndarray:
@@ -285,6 +285,8 @@ class _QStep:
 
 
 def _check_shapes(Fm, fv, Cm, cv):
+    """Check the shapes, broadcast to the batch and flatten it: (lead, B, T, dX, n, (Fm, fv, Cm,
+    cv) as [B, ...])."""
     *lead, T, dX, n = Fm.shape
     if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, n, n) or cv.shape[-2:] != (T, n):
         raise ValueError(
@@ -361,8 +363,9 @@ def lqr_backward(
     Args:
       Fm: dynamics matrices [..., T, dX, dXU].
       fv: dynamics offsets [..., T, dX].
-      Cm: cost Hessians [..., T, dXU, dXU], symmetric (not checked: an asymmetric Cm gives wrong
-        gains; ``sym`` symmetrises one).
+      Cm: cost Hessians [..., T, dXU, dXU]; only the symmetric part ``sym(Cm)`` enters (the
+        cost is 0.5 xu' Cm xu): both backends solve it (the compiled one forms it as it reads Cm,
+        the numpy one makes a symmetrised copy), and ``Qtt`` is built from it.
       cv: cost gradients [..., T, dXU].
       reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
       Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
@@ -402,6 +405,7 @@ def lqr_backward(
         return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd,
                          reg=float(reg), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o)
     Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
+    Cm_b = sym(Cm_b)
     K = np.empty((T, B, dU, dX))
     k = np.empty((T, B, dU))
     Lall = np.empty((T, B, dU, dU))

@@ -230,20 +230,6 @@ def run_one(task: RunTask) -> dict:
     return status
 
 
-def _init_worker(parent: int) -> None:
-    """Local worker processes: one thread each, and die with the study (Linux: PR_SET_PDEATHSIG)."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    if os.getppid() != parent:  # the study died before the signal was armed
-        os._exit(1)
-
-
 # --------------------------------------------------------------------------------------------
 # Planning: everything is validated before anything is written
 # --------------------------------------------------------------------------------------------
@@ -412,55 +398,45 @@ def _stage(task: RunTask) -> str | None:
     return "finishing"
 
 
-def _failed_status(task: RunTask, err: BaseException) -> dict:
-    status = {"status": "failed", "error": one_line(err)}
+def _failed_status(task: RunTask, err: BaseException | str) -> dict:
+    status = {"status": "failed", "error": err if isinstance(err, str) else one_line(err)}
     write_status(Path(task.run_dir), status)
     return status
 
 
+def _work(payload: Any) -> Any:
+    """A local worker's task: a `RunTask` (`run_one`) or a callable (the study's aggregation)."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return run_one(payload) if isinstance(payload, RunTask) else payload()
+
+
 def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Callable,
                final: Callable | None = None):
-    """Run `tasks` on local spawn workers; then `final()` on one of them (None if no `final`).
+    """Run `tasks` on local spawn workers (`workers.Pool`: they die with the study, and a run
+    whose worker dies costs only that run); then `final()` on one of them (None if no `final`).
 
     `final` (the study's aggregation) runs in a worker because the workers have already imported
     torch, scipy and matplotlib: done in this process it would pay those imports again, seconds
-    that `--jobs` cannot shorten. If the pool broke (a worker died), it runs here instead.
+    that `--jobs` cannot shorten.
     """
-    import concurrent.futures as cf
-    import multiprocessing
-    from concurrent.futures.process import BrokenProcessPool
+    from gps_idg.workers import Pool
 
-    ctx = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=ctx,
-                                  initializer=_init_worker, initargs=(os.getpid(),))
-    futures = {pool.submit(run_one, t): t for t in tasks}
-    pending = set(futures)
-    try:
-        while pending:
-            done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                try:
-                    status = fut.result()
-                except Exception as err:  # the worker process died
-                    status = _failed_status(futures[fut], err)
-                on_done(futures[fut], status)
+    with Pool(_work, min(jobs, len(tasks))) as pool:
+        for i, outcome in pool.map(tasks, poll_s=POLL_S, on_wait=on_poll):
+            if outcome.ok:
+                status = outcome.value
+            else:  # run_one records a failing run itself: this is a worker that died
+                status = _failed_status(tasks[i], outcome.error)
+            on_done(tasks[i], status)
             on_poll()
-        result = None
-        if final is not None:
-            try:
-                result = pool.submit(final).result()
-            except BrokenProcessPool:
-                result = final()
-    except BaseException:  # interrupted: stop the runs now (--resume continues them)
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        for proc in procs:
-            proc.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            proc.join(timeout=10)
-        raise
-    pool.shutdown(wait=True)
-    return result
+        if final is None:
+            return None
+        ((_, outcome),) = list(pool.map([final]))
+    if outcome.ok:
+        return outcome.value
+    return final()  # its worker died (the error repeats here, with a traceback, if it is real)
 
 
 def _run_ray(tasks: list[RunTask], jobs: int, address: str, on_done: Callable, on_poll: Callable) -> None:

@@ -6,6 +6,7 @@ method (critical gamma = squared H-infinity norm)."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -134,8 +135,9 @@ def test_config_validates_the_new_fields():
 
 
 def test_pooling_adversaries_gives_the_upper_envelope():
-    """Each gamma gets the best adversary of the whole sweep: cost and effort become monotone,
-    and the picked adversary's evaluation over several rollouts comes with it."""
+    """Each gamma gets the best adversary of the whole sweep at that gamma (the brute-force
+    maximum of c_j - gamma g_j over every gamma's adversary j), and the picked adversary's
+    evaluation over several rollouts comes with it."""
     rng = np.random.default_rng(0)
     gammas = [0.01, 0.1, 1.0, 10.0]
     done = {}
@@ -145,17 +147,62 @@ def test_pooling_adversaries_gives_the_upper_envelope():
                               eval_cost=cost + rng.uniform(0, 1, 3))
     best = pooled(done)
     for m in range(3):
-        cost = [best[g]["policy_cost"][m] for g in gammas]
-        effort = [best[g]["effort"][m] for g in gammas]
-        assert cost == sorted(cost, reverse=True) and effort == sorted(effort, reverse=True)
         for g in gammas:  # the optimum over all candidates, and never below the gamma's own
             options = [done[h]["policy_cost"][m] - g * done[h]["effort"][m] for h in gammas]
             assert best[g]["objective"][m] == pytest.approx(max(options))
+            assert best[g]["source_gamma"][m] == gammas[int(np.argmax(options))]
             assert best[g]["objective"][m] >= done[g]["objective"][m]
             source = best[g]["source_gamma"][m]
             for key in ("success_rate", "eval_cost", "eval_final_distance", "success", "effort"):
                 assert best[g][key][m] == done[source][key][m], key
     assert any(best[g]["source_gamma"][m] != g for g in gammas for m in range(3)), "pooling picked others"
+
+
+def test_pooling_keeps_a_failed_local_search_from_flattering_gamma_star():
+    """The adversary search at gamma = 2 found nothing (a zero attack), so on its own results
+    the policy looks robust from gamma = 2 on. gamma = 1's adversary (cost 80, effort 25) is
+    admissible at gamma = 2 and better there (80 - 2 * 25 = 30 > 0 and > gamma = 4's 20 - 2 = 18),
+    and it breaks the policy (success only while the cost < 50): pooled, gamma = 2 fails and
+    gamma* is 4, not 2. At gamma = 4 the same adversary is worse than 4's own (80 - 100 < 16),
+    so 4 keeps its own and passes: pooling does not just spread the strongest attack."""
+    strong = fake_result(1.0, [80.0] * 4, [25.0] * 4)
+    done = {1.0: strong, 2.0: fake_result(2.0, [0.0] * 4, [0.0] * 4), 4.0: fake_result(4.0, [20.0] * 4, [1.0] * 4)}
+    rule = absolute(3)
+    gammas = sorted(done)
+    own = censored_gamma_star(gammas, [rule(done[g]) for g in gammas])
+    assert own == Censored(2.0, "none"), "the failed search alone would report gamma* = 2"
+    view = pooled(done)
+    assert view[2.0]["source_gamma"] == [1.0] * 4 and view[2.0]["objective"] == [30.0] * 4
+    assert view[2.0]["policy_cost"] == [80.0] * 4 and view[2.0]["success"] == [False] * 4
+    assert view[4.0]["source_gamma"] == [4.0] * 4, "80 - 4 * 25 = -20 < 20 - 4 * 1 = 16"
+    assert [rule(view[g]) for g in gammas] == [False, False, True]
+    assert censored_gamma_star(gammas, [rule(view[g]) for g in gammas]) == Censored(4.0, "none")
+
+
+def test_bisection_skips_what_cannot_be_judged():
+    """A sweep gamma without a verdict (its evaluation is not finite: None) counts for neither
+    value, so the bracket starts at the largest gamma that was judged and failed; a bisection
+    point whose adversary could not be trained (run_gamma returns None) ends the bisection
+    without entering the results."""
+    rule = absolute(3)
+
+    def verdict(result):
+        return None if any(math.isnan(c) for c in result["eval_cost"]) else rule(result)
+
+    nan = fake_result(30.0, [0.0] * 4, [0.0] * 4, eval_cost=[math.nan] * 4)
+    done = {1.0: fake_result(1.0, [90.0] * 4, [50.0] * 4), 30.0: nan,
+            100.0: fake_result(100.0, [0.0] * 4, [0.0] * 4)}
+    calls = []
+
+    def run_gamma(g):
+        calls.append(g)
+        return fake_result(g, [0.0] * 4, [0.0] * 4) if g > 5 else None  # cannot be trained below 5
+
+    star, refined = bisect_gamma_star(done, [1.0, 30.0, 100.0], run_gamma, 3, verdict, pool=False)
+    # the bracket is [1, 100] (30 is unjudged, not failing): 10 passes, sqrt(10) fails to train
+    assert calls == [10.0, pytest.approx(10**0.5)]
+    assert sorted(done) == [1.0, 10.0, 30.0, 100.0], "the untrained point is not a result"
+    assert (star, refined) == (100.0, 10.0)
 
 
 def test_bisection_is_judged_under_the_final_pool():
@@ -386,6 +433,11 @@ def _check_figures(res: dict) -> None:
     assert isinstance(res["tradeoff_area"], float) and res["tradeoff_area"] >= 0
     assert res["robustness_margin"] == pytest.approx(1.0 / res["gamma_star"])
     assert "gamma_star_refined" in res and res["gamma_star_refined_censored"] in CENSORING
+    # a sweep without faults: every gamma finished, judged, and gamma* comes from all of them
+    assert [r["status"] for r in res["per_gamma"]] == ["ok"] * len(gammas)
+    assert all(r["attempts"] == 1 and r["error"] is None and r["nonfinite"] == [] for r in res["per_gamma"])
+    assert res["gamma_star_from"] == gammas and res["gamma_star_note"] is None
+    assert res["gammas_failed"] == res["gammas_not_judged"] == res["failures"] == []
 
 
 def test_sweep_outputs(sweep):
@@ -501,3 +553,17 @@ def test_critical_gamma_is_the_squared_hinf_norm():
     long = critical_gamma(A, B, E, Q, R, K, T=400).gamma
     assert short < long
     assert abs(long / hinf - 1.0) < 0.05
+
+
+@pytest.mark.parametrize("cost, effort", [(float("nan"), float("nan")), (-3.0, 0.0)])
+def test_chart_draws_sweeps_without_a_positive_finite_value(cost, effort):
+    """A sweep whose costs are all non-finite (every gamma unjudged) or non-positive, with no
+    attack of positive effort, still gives a chart (log axes only where there is data for them)."""
+    from gps_idg.algorithms.robustness import plot_robustness
+
+    rows = [{"gamma": g, "adversary_cost": cost, "policy_cost": cost, "success_rate": 1.0, "accepted": None,
+             "status": "nonfinite", "effort": effort, "cost_ratio": cost} for g in (0.01, 1.0, 100.0)]
+    fig = plot_robustness(rows, cost, None, title="t")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    assert buf.getvalue()[:4] == b"\x89PNG"

@@ -30,14 +30,17 @@ ROBUST_IDG = str(ROOT / "experiments/peg_robust_idg")
 # CI-sized robustness runs of the real configs (as tests/test_run.py and test_robustness.py).
 SMALL = sets(CI_GPS, CI_SWEEP)
 
-# peg_robust whose robustness stage loads a policy that does not exist: it fails at run time
-# (after its GPS stage), where no config validation can catch it.
-BAD_CONFIG = f'''
+# Two copies of peg_robust whose runs fail at run time, after their GPS stage, where no config
+# validation can catch it: the sweep's fault hook (robustness.FAULT_ENV, set for the whole study,
+# each entry limited to one experiment by its name) makes every gamma of peg_bad_sweep raise (a
+# run that fails) and kills the process running peg_dying_worker's first gamma (a worker that dies).
+BAD_CONFIG = """
 from gps_idg.config import apply_overrides, load_experiment
 
-CONFIG = apply_overrides(load_experiment({ROBUST!r}),
-                         ["name=peg_bad_checkpoint", "robustness.policy_checkpoint=/nonexistent/run"])
-'''
+CONFIG = apply_overrides(load_experiment({robust!r}), ["name={name}"])
+"""
+BAD = ("peg_bad_sweep", "peg_dying_worker")
+FAULTS = "raise@0.01/peg_bad_sweep,raise@100/peg_bad_sweep,exit@0.01/peg_dying_worker"
 
 
 def _rows(path: Path, experiment: str | None = None) -> list[dict]:
@@ -65,15 +68,23 @@ def reference(tmp_path_factory) -> dict:
     with open(root / "lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (root / "result.json").is_file():
-            bad = root / "peg_bad_checkpoint"
-            bad.mkdir(exist_ok=True)
-            (bad / "config.py").write_text(BAD_CONFIG)
+            bad = []
+            for name in BAD:
+                (root / name).mkdir(exist_ok=True)
+                (root / name / "config.py").write_text(BAD_CONFIG.format(robust=ROBUST, name=name))
+                bad.append(str(root / name))
             out = root / "out"
             buf = io.StringIO()
             tic = time.perf_counter()
-            with contextlib.redirect_stdout(buf):
-                rc = study.main([ROBUST, ROBUST_IDG, str(bad), "--seeds", "0-1", "--jobs", "2", "--out", str(out),
-                                 "--quiet", *SMALL])
+            from gps_idg.algorithms.robustness import FAULT_ENV
+
+            os.environ[FAULT_ENV] = FAULTS  # inherited by the study's workers
+            try:
+                with contextlib.redirect_stdout(buf):
+                    rc = study.main([ROBUST, ROBUST_IDG, *bad, "--seeds", "0-1", "--jobs", "2", "--out", str(out),
+                                     "--quiet", *SMALL])
+            finally:
+                del os.environ[FAULT_ENV]
             (root / "result.json").write_text(json.dumps({"rc": rc, "stdout": buf.getvalue(), "out": str(out),
                                                           "wall_s": time.perf_counter() - tic}))
         fcntl.flock(lock, fcntl.LOCK_UN)
@@ -98,17 +109,24 @@ def test_study_writes_rows_aggregates_and_figures(reference):
     assert [(r["experiment"], r["seed"], r["status"]) for r in rows] == [
         ("peg_robust", "0", "done"), ("peg_robust", "1", "done"),
         ("peg_robust_idg", "0", "done"), ("peg_robust_idg", "1", "done"),
-        ("peg_bad_checkpoint", "0", "failed"), ("peg_bad_checkpoint", "1", "failed")]
+        ("peg_bad_sweep", "0", "failed"), ("peg_bad_sweep", "1", "failed"),
+        ("peg_dying_worker", "0", "failed"), ("peg_dying_worker", "1", "failed")]
     for r in rows:
         run_dir = out / r["experiment"] / f"seed{r['seed']}"
         config = json.loads((run_dir / "config.json").read_text())
         assert config["seed"] == int(r["seed"]) and config["task"]["T"] == 20 and config["workers"] == 1
         status = json.loads((run_dir / "status.json").read_text())
-        assert status["status"] == r["status"] and status["wall_time_s"] > 0
+        assert status["status"] == r["status"]
         if r["status"] == "failed":
-            assert "/nonexistent/run" in r["error"] and "\n" not in r["error"] and r["error"] == status["error"]
-            assert "Traceback" in (run_dir / "log.txt").read_text()
+            assert "\n" not in r["error"] and r["error"] == status["error"]
+            if r["experiment"] == "peg_bad_sweep":  # the run raised: its worker recorded it
+                assert "no gamma of the sweep could be judged (failed: 0.01, 100" in r["error"], r["error"]
+                assert "fault injected" in (run_dir / "log.txt").read_text()
+                assert status["wall_time_s"] > 0
+            else:  # the worker died mid-run: the study recorded it and went on
+                assert r["error"] == "the worker process exited with code 3 without a result"
             continue
+        assert status["wall_time_s"] > 0
         # An ordinary run directory, and the row is read from its results.json.
         assert (run_dir / "checkpoint.pt").is_file() and list((run_dir / "tb").glob("events.out.tfevents.*"))
         results = json.loads((run_dir / "results.json").read_text())
@@ -127,11 +145,12 @@ def test_study_writes_rows_aggregates_and_figures(reference):
         assert r["error"] == ""
 
     stats = json.loads((out / "study.json").read_text())
-    assert stats["experiment_names"] == ["peg_robust", "peg_robust_idg", "peg_bad_checkpoint"]
+    assert stats["experiment_names"] == ["peg_robust", "peg_robust_idg", *BAD]
     assert set(stats["experiments"]) == set(stats["experiment_names"])
-    bad = stats["experiments"]["peg_bad_checkpoint"]
-    assert (bad["n_done"], bad["n_failed"], bad["metrics"]) == (0, 2, {})
-    assert len(stats["failed"]) == 2
+    for name in BAD:
+        bad = stats["experiments"][name]
+        assert (bad["n_done"], bad["n_failed"], bad["metrics"]) == (0, 2, {})
+    assert len(stats["failed"]) == 4
     for name in ("peg_robust", "peg_robust_idg"):
         e = stats["experiments"][name]
         assert (e["n_runs"], e["n_done"], e["seeds"]) == (2, 2, [0, 1])
@@ -165,9 +184,9 @@ def test_study_writes_rows_aggregates_and_figures(reference):
     assert event.encoded_image_string == png  # the figure is drawn once, for the file and TensorBoard
     assert (event.width, event.height) == (int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big"))
     text = reference["stdout"]
-    assert "peg_robust | 2/0/2 |" in text and "peg_bad_checkpoint | 0/2/2 |" in text
+    assert "peg_robust | 2/0/2 |" in text and "peg_bad_sweep | 0/2/2 |" in text and "peg_dying_worker | 0/2/2 |" in text
     assert "peg_robust_idg - peg_robust: gamma_star median difference" in text
-    assert text.count("failed: peg_bad_checkpoint/seed") == 2
+    assert text.count("failed: peg_bad_sweep/seed") == 2 and text.count("failed: peg_dying_worker/seed") == 2
 
 
 def test_runs_log_their_hyperparameters(reference):

@@ -20,18 +20,24 @@ attack against the adversary's effort, summarised as the gamma at which the cost
 (`cost_double_gamma`) and the area `tradeoff_area`. docs/robustness.md explains how to read them.
 
 Gammas are independent: each runs from the same seed (common random numbers, which also makes
-the curve smoother), in worker processes when `workers > 1`, with results identical to a
-serial run.
+the curve smoother), in worker processes when `workers > 1` (`gps_idg.workers.Pool`: they die
+with the run), with results identical to a serial run. Each finished gamma is saved at once to
+robustness_partial.pt (`--resume` redoes only the others). A gamma whose run raises, or whose
+worker process dies, is retried once, serially; if it fails again it is marked `failed` and the
+sweep goes on: gamma* and the cost figures are computed from the gammas that could be judged
+and say so (`gamma_star_from`, `gamma_star_note`). Non-finite numbers are written as null, each
+row says which (`status`, `nonfinite`), and a gamma whose evaluation is not finite is not judged
+(`accepted` null).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import csv
 import io
 import math
-import multiprocessing
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
@@ -39,7 +45,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from gps_idg import checkpoint
+from gps_idg import checkpoint, workers
 from gps_idg.algorithms.gps import AdversaryConfig
 from gps_idg.algorithms.idg import closed_loop_hinf_sq, critical_gamma
 from gps_idg.config import require
@@ -57,6 +63,8 @@ __all__ = [
     "tradeoff_area",
     "bisect_gamma_star",
     "accepted",
+    "verdict",
+    "FAULT_ENV",
     "evaluate_rollouts",
     "pooled",
     "critical_gamma",
@@ -315,21 +323,37 @@ def bisect_gamma_star(
     again at the end, under the final pool: gamma* over the sweep gammas, the refined value over
     every gamma evaluated. Without bisection (``steps`` 0, no failing sweep gamma, or no gamma*
     at all: the transition is not interior) both are gamma*. None: the largest gamma fails.
+
+    ``accept`` may return None (a result that cannot be judged: its evaluation is not finite)
+    and ``run_gamma`` may return None (the gamma's adversary could not be trained): such a
+    gamma counts for neither value, and a bisection point of either kind ends the bisection
+    (the bracket cannot be halved past it).
     """
-    def star_of(gs: Sequence[float]) -> float | None:
+    def known(gs: Sequence[float]) -> dict[float, bool]:
         view = judged(done, pool)
-        return gamma_star(gs, [accept(view[g]) for g in gs])
+        verdicts = {g: accept(view[g]) for g in gs if g in view}
+        return {g: bool(v) for g, v in verdicts.items() if v is not None}
+
+    def star_of(gs: Sequence[float]) -> float | None:
+        verdicts = known(gs)
+        return gamma_star(list(verdicts), list(verdicts.values()))
 
     star = star_of(gammas)
-    failing = [g for g in gammas if star is not None and g < star]
+    failing = [g for g in known(gammas) if star is not None and g < star]
     if not steps or not failing:
         return star, star
     lo, hi = max(failing), star
     for _ in range(steps):
         mid = float(np.sqrt(lo * hi))
         if mid not in done:
-            done[mid] = run_gamma(mid)
-        if accept(judged(done, pool)[mid]):
+            result = run_gamma(mid)
+            if result is None:
+                break
+            done[mid] = result
+        ok = accept(judged(done, pool)[mid])
+        if ok is None:
+            break
+        if ok:
             hi = mid
         else:
             lo = mid
@@ -437,13 +461,52 @@ def _evaluate(payload: dict, envs: Sequence[Any], cost_fns: Sequence[Any], act: 
         return evaluate_rollouts(envs, cost_fns, act, adversary_act, rollouts, noise, scale, payload["seed"])
 
 
+FAULT_ENV = "GPS_IDG_SWEEP_FAULT"
+"""Test hook: faults injected into `_run_gamma`, read from this environment variable in the
+process that runs the gamma (a worker inherits it). Comma-separated entries
+``KIND@GAMMA`` or ``KIND@GAMMA#ATTEMPT`` (only at that attempt, 1 or 2), either followed by
+``/NAME`` to hit only the runs of the experiment called NAME (a study of several). KIND: ``raise`` (an
+exception), ``exit`` (the process ends at once: os._exit(3)), ``sleep`` (hang for an hour, to
+be killed), ``nan`` (the result's objective, policy cost and evaluation cost on the first
+condition become NaN)."""
+
+_FAULT_KINDS = ("raise", "exit", "sleep", "nan")
+
+
+def _injected_faults(gamma: float, attempt: int, name: str | None = None) -> set[str]:
+    """The kinds of fault `FAULT_ENV` asks for at this gamma and attempt (in experiment `name`)."""
+    kinds = set()
+    for entry in os.environ.get(FAULT_ENV, "").split(","):
+        if not entry.strip():
+            continue
+        entry, _, only_name = entry.strip().partition("/")
+        kind, _, rest = entry.partition("@")
+        where, _, only = rest.partition("#")
+        if kind not in _FAULT_KINDS:
+            raise ValueError(f"{FAULT_ENV}: unknown fault {kind!r} in {entry!r} (one of {_FAULT_KINDS})")
+        if float(where) == gamma and (not only or int(only) == attempt) and (not only_name or only_name == name):
+            kinds.add(kind)
+    return kinds
+
+
 def _run_gamma(payload: dict) -> dict:
     """Train and evaluate the adversary of one gamma (picklable for worker processes): the
     noiseless evaluation of the best adversary per condition (`Adversary.run`) and its
-    evaluation over several rollouts (`success_rate`, `eval_cost`, `eval_final_distance`)."""
+    evaluation over several rollouts (`success_rate`, `eval_cost`, `eval_final_distance`).
+    `attempts` is the payload's `attempt` (1, or 2 for the retry)."""
     from gps_idg.algorithms.gps import Adversary
 
     gamma = payload["gamma"]
+    attempt = int(payload.get("attempt", 1))
+    faults = _injected_faults(float(gamma), attempt, payload.get("name"))
+    if "raise" in faults:
+        raise RuntimeError(f"fault injected by {FAULT_ENV} at gamma {gamma:g}, attempt {attempt}")
+    if "exit" in faults:
+        os._exit(3)
+    if "sleep" in faults:
+        import time
+
+        time.sleep(3600)
     with _frozen_policy(payload) as (envs, cost_fns, act, jac):
         adversary = Adversary(act, jac, envs, cost_fns, gamma, payload["adversary"], payload["task"],
                               payload["seed"])
@@ -451,12 +514,16 @@ def _run_gamma(payload: dict) -> dict:
         evaluation = _evaluate(payload, envs, cost_fns, act, adversary.best_adversary())
     evaluation.pop("eval_success")  # the noiseless rollout again: `success` holds it
     best = adversary.best_controllers
-    return {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()}, **evaluation,
-            "history": adversary.history,
-            # The best adversary per training condition (`Adversary.best_adversary`: v = clip(Kv x
-            # + kv, -bound, bound)), kept in robustness_partial.pt for `gps_idg.evaluate`.
-            "adversary": {"K": np.array(best.K), "k": np.array(best.k),
-                          "bound": None if adversary.bound is None else np.array(adversary.bound)}}
+    out = {"gamma": gamma, **{k: np.asarray(v).tolist() for k, v in result.items()}, **evaluation,
+           "history": adversary.history, "attempts": attempt,
+           # The best adversary per training condition (`Adversary.best_adversary`: v = clip(Kv x
+           # + kv, -bound, bound)), kept in robustness_partial.pt for `gps_idg.evaluate`.
+           "adversary": {"K": np.array(best.K), "k": np.array(best.k),
+                         "bound": None if adversary.bound is None else np.array(adversary.bound)}}
+    if "nan" in faults:
+        for key in ("objective", "policy_cost", "eval_cost"):
+            out[key][0] = math.nan
+    return out
 
 
 def _nominal(payload: dict) -> dict:
@@ -474,28 +541,6 @@ def _nominal(payload: dict) -> dict:
     evaluation.pop("eval_success")
     return {"policy_cost": cost.tolist(), "success": metrics["success"].tolist(),
             "final_distance": metrics["distance"].tolist(), **evaluation, "cost_floor": floor}
-
-
-def _map(fn, payloads: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=len(payloads), desc=desc, disable=not progress, dynamic_ncols=True)
-    results: list[dict | None] = [None] * len(payloads)
-    try:
-        if workers <= 1 or len(payloads) == 1:
-            for i, p in enumerate(payloads):
-                results[i] = fn(p)
-                bar.update(1)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futures = {pool.submit(fn, p): i for i, p in enumerate(payloads)}
-                for fut in concurrent.futures.as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update(1)
-    finally:
-        bar.close()
-    return results  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------
@@ -554,32 +599,69 @@ def _load_policy_state(path: str) -> dict:
         raise ValueError(f"{p} holds no trained network policy (an mdgps checkpoint)") from None
 
 
+def _mean(values: Any) -> float:
+    """The mean of numbers (None counts as NaN)."""
+    return float(np.mean(np.asarray(values, dtype=float)))
+
+
+def verdict(accept: Callable[[dict], bool], result: dict) -> bool | None:
+    """``accept(result)``, or None when the result cannot be judged: the mean success rate or
+    the mean evaluation cost over its rollouts is not finite (a NaN is not a failure)."""
+    if not (math.isfinite(_mean(result["success_rate"])) and math.isfinite(_mean(result["eval_cost"]))):
+        return None
+    return bool(accept(result))
+
+
+STATUSES = ("ok", "nonfinite", "failed")
+"""A sweep gamma's `status`: `ok` (finished, every number finite), `nonfinite` (finished; the
+numbers listed in `nonfinite` are not finite and written as null), `failed` (its adversary
+could not be trained: the run raised or its worker process died, twice)."""
+
+
 def _row(result: dict, accept: Acceptance) -> dict:
     success = np.asarray(result["success"], dtype=bool)
-    return {
+    row = {
         "gamma": float(result["gamma"]),
-        "adversary_objective": float(np.mean(result["objective"])),
-        "adversary_cost": float(-np.mean(result["objective"])),
-        "policy_cost": float(np.mean(result["policy_cost"])),
-        "eval_cost": float(np.mean(result["eval_cost"])),
-        "cost_ratio": accept.cost_ratio(result["eval_cost"]),
-        "success_rate": float(np.mean(result["success_rate"])),
+        "adversary_objective": _mean(result["objective"]),
+        "adversary_cost": -_mean(result["objective"]),
+        "policy_cost": _mean(result["policy_cost"]),
+        "eval_cost": _mean(result["eval_cost"]),
+        "cost_ratio": accept.cost_ratio(np.asarray(result["eval_cost"], dtype=float)),
+        "success_rate": _mean(result["success_rate"]),
         "noiseless_success_rate": float(success.mean()),
         "successes": int(success.sum()),
-        "final_distance": float(np.mean(result["final_distance"])),
-        "effort": float(np.mean(result["effort"])),
-        "sample_objective_last": float(np.mean(result["history"][-1]["sample_objective"])),
-        "accepted": accept(result),
+        "final_distance": _mean(result["final_distance"]),
+        "effort": _mean(result["effort"]),
+        "sample_objective_last": _mean(result["history"][-1]["sample_objective"]),
+        "accepted": verdict(accept, result),
         "per_condition": {k: result[k] for k in _PER_CONDITION + ("source_gamma",) if k in result},
     }
+    nonfinite = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+    nonfinite += [f"per_condition.{k}" for k, v in row["per_condition"].items()
+                  if not np.all(np.isfinite(np.asarray(v, dtype=float)))]
+    row.update(status="nonfinite" if nonfinite else "ok", attempts=int(result.get("attempts", 1)),
+               error=None, nonfinite=nonfinite)
+    return row
+
+
+_ROW_NUMBERS = ("adversary_objective", "adversary_cost", "policy_cost", "eval_cost", "cost_ratio", "success_rate",
+                "noiseless_success_rate", "successes", "final_distance", "effort", "sample_objective_last")
+
+
+def _failed_row(failure: dict) -> dict:
+    """The row of a gamma whose adversary could not be trained: no numbers, the error."""
+    row: dict[str, Any] = {k: None for k in _ROW_NUMBERS}
+    row.update(gamma=float(failure["gamma"]), accepted=None, per_condition=None, status="failed",
+               attempts=failure["attempts"], error=failure["error"], nonfinite=[])
+    return row
 
 
 CSV_COLUMNS = ("gamma", "adversary_objective", "adversary_cost", "policy_cost", "eval_cost", "cost_ratio",
                "success_rate", "noiseless_success_rate", "successes", "final_distance", "effort",
-               "sample_objective_last", "accepted", "gamma_star", "gamma_star_censored",
+               "sample_objective_last", "accepted", "status", "attempts", "gamma_star", "gamma_star_censored",
                "gamma_cost_double", "gamma_cost_double_censored")
-"""robustness.csv: one row per sweep gamma; the last four columns repeat the sweep's figures and
-their censoring on every row."""
+"""robustness.csv: one row per sweep gamma (empty cells: not finite, or a failed gamma); the last
+four columns repeat the sweep's figures and their censoring on every row."""
 
 
 def _write_csv(path: Path, rows: list[dict], figures: dict) -> None:
@@ -598,11 +680,15 @@ def _finite(values: Sequence[float]) -> np.ndarray:
 
 def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | float | None, title: str = "",
                     cost_double: Censored | None = None, tradeoff: Sequence[dict] = (),
-                    nominal_success_rate: float | None = None, cost_factor: float | None = None):
+                    nominal_success_rate: float | None = None, cost_factor: float | None = None,
+                    note: str | None = None):
     """The robustness chart: the adversary's cost per gamma (bars, log gamma axis); the policy's
     cost and success rate under attack against gamma; and the performance-robustness tradeoff,
     the cost ratio under attack against the adversary's effort. gamma* and the cost-doubling
-    gamma are annotated with their censoring ("gamma* <= x", "gamma* > x")."""
+    gamma are annotated with their censoring ("gamma* <= x", "gamma* > x"), and with ``note``
+    (which gammas they come from, when some could not be judged). A row whose `status` is not
+    `ok` is marked on the bar chart ("failed", or "not finite" where its verdict is unknown);
+    bars of gammas without a verdict are grey."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -613,22 +699,33 @@ def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | floa
     g = np.array([r["gamma"] for r in rows])
     adv = _finite([r["adversary_cost"] for r in rows])
     cost = _finite([r["policy_cost"] for r in rows])
-    succ = np.array([r["success_rate"] for r in rows])
+    succ = _finite([r["success_rate"] for r in rows])
     fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.4))
     width = 0.35 * g  # bars of equal width on the log axis
     ax0.bar(g, np.nan_to_num(adv), width=width,
-            color=["tab:green" if r["accepted"] else "tab:red" for r in rows], edgecolor="black")
+            color=["lightgray" if r["accepted"] is None else "tab:green" if r["accepted"] else "tab:red"
+                   for r in rows], edgecolor="black")
+    for r in rows:
+        status = r.get("status", "ok")
+        if status == "failed" or (status == "nonfinite" and r["accepted"] is None):
+            ax0.annotate("failed" if status == "failed" else "not finite", xy=(r["gamma"], 0.03),
+                         xycoords=("data", "axes fraction"), rotation=90, ha="center", va="bottom",
+                         fontsize=8, color="dimgray")
     ax0.set_xscale("log")
     nonzero = np.abs(adv[np.isfinite(adv) & (adv != 0)])
     ax0.set_yscale("symlog", linthresh=max(1.0, float(nonzero.min())) if nonzero.size else 1.0)
     ax0.set_xlabel("gamma (penalty on the adversary's effort)")
     ax0.set_ylabel("adversary's optimal cost  sum -c + gamma g")
-    ax0.set_title("Optimal adversarial cost vs gamma (green: accepted)")
+    ax0.set_title("Optimal adversarial cost vs gamma (green: accepted"
+                  + ("; grey: no verdict)" if any(r["accepted"] is None for r in rows) else ")"),
+                  fontsize=10 if any(r["accepted"] is None for r in rows) else None)
     ax0.axhline(0.0, color="black", linewidth=0.5)
     ax1.plot(g, cost, "o-", color="tab:blue", label="policy cost under attack")
     ax1.axhline(nominal_cost, color="tab:blue", linestyle=":", label="nominal cost")
     ax1.set_xscale("log")
-    ax1.set_yscale("log" if np.all(cost[np.isfinite(cost)] > 0) else "symlog")
+    ax1.set_xlim(ax0.get_xlim())  # the bar chart's gammas (a sweep with no finite cost draws no line)
+    shown = np.append(cost[np.isfinite(cost)], nominal_cost if np.isfinite(nominal_cost) else [])
+    ax1.set_yscale("log" if shown.size and np.all(shown > 0) else "symlog")
     ax1.set_xlabel("gamma")
     ax1.set_ylabel("policy cost", color="tab:blue")
     twin = ax1.twinx()
@@ -641,6 +738,7 @@ def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | floa
         for ax in (ax0, ax1):
             ax.axvline(star.value, color="gray", linestyle="--")
         text = star.label("gamma*") + (f"\n({star.reason})" if star.censored == "right" and star.reason else "")
+        text += f"\n{note}" if note else ""
         ax1.annotate(text, xy=(star.value, 0.88), xycoords=("data", "axes fraction"), fontsize=9,
                      ha="right" if star.censored == "right" else "left")
     ax1.set_title("Policy under attack vs gamma")
@@ -666,7 +764,8 @@ def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | floa
     ax2.axhline(COST_DOUBLE, color="black", linestyle="--", linewidth=0.8, label="cost doubled")
     if cost_factor is not None and cost_factor != COST_DOUBLE:
         ax2.axhline(cost_factor, color="gray", linestyle=":", linewidth=0.8, label="acceptance cost factor")
-    ax2.set_xscale("log")
+    if np.isfinite(effort).any() or any(np.isfinite(positive([p["effort"] for p in tradeoff]))):
+        ax2.set_xscale("log")  # (with no attack of positive effort, the panel stays linear and empty)
     ax2.set_yscale("log")
     drawn = ratio[np.isfinite(ratio)]
     ax2.set_ylim(min(0.8, float(drawn.min()) / 1.2) if drawn.size else 0.8,
@@ -707,7 +806,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     from gps_idg.policies.neural import PolicyNetConfig
 
     policy_config = config.gps.policy if config.gps is not None else PolicyNetConfig()
-    base = {"task": task, "adversary": rob.adversary, "seed": config.seed,
+    base = {"name": config.name, "task": task, "adversary": rob.adversary, "seed": config.seed,
             "policy_config": policy_config, "policy_state": policy_state,
             "evaluation": (rob.eval_rollouts, rob.eval_noise)}
     tic = time.perf_counter()
@@ -715,36 +814,87 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     nominal_cost = float(np.mean(nominal["policy_cost"]))
     accept = Acceptance.of(rob, nominal)
 
+    def judge(result: dict) -> bool | None:
+        return verdict(accept, result)
+
     done: dict[float, dict] = {}
+    failures: dict[float, dict] = {}
     partial = run_dir / "robustness_partial.pt"
     if resume and partial.is_file():
         done = {float(r["gamma"]): r for r in checkpoint.load(partial)["results"]}
     gammas = sorted(set(float(g) for g in rob.gammas))
     todo = [g for g in gammas if g not in done]
-    results = _map(_run_gamma, [{**base, "gamma": g} for g in todo], config.workers, progress,
-                   f"{config.name} gamma sweep")
-    for r in results:
-        done[float(r["gamma"])] = r
-    checkpoint.save(partial, {"results": list(done.values())})
 
-    def view() -> dict[float, dict]:
-        return judged(done, rob.pool_adversaries)
+    def save() -> None:
+        checkpoint.save(partial, {"results": [done[g] for g in sorted(done)]})
 
-    n_done = len(done)
-    bisect_gamma_star(done, gammas, lambda g: _map(_run_gamma, [{**base, "gamma": g}], 1, False, "")[0],
-                      rob.bisection_steps, accept, rob.pool_adversaries)
-    if len(done) > n_done:
-        checkpoint.save(partial, {"results": list(done.values())})
+    with workers.executor(_run_gamma, config.workers) as pool:
+
+        def attempt(gs: list[float], n: int, bar: Any = None) -> dict[float, workers.Outcome]:
+            """Attempt `n` at each of `gs`; saves each finished gamma at once; returns the failures."""
+            failed = {}
+            for i, outcome in pool.map([{**base, "gamma": g, "attempt": n} for g in gs]):
+                if outcome.ok:
+                    done[gs[i]] = outcome.value
+                    save()
+                else:
+                    failed[gs[i]] = outcome
+                    print(f"{config.name}: gamma {gs[i]:g} failed (attempt {n} of 2): {outcome.error}"
+                          + (f"\n{outcome.traceback}" if outcome.traceback else ""), file=sys.stderr, flush=True)
+                if bar is not None and (outcome.ok or n == 2):
+                    bar.update(1)
+            return failed
+
+        def run_gammas(gs: list[float], stage: str, bar: Any = None) -> None:
+            """Every gamma of `gs` (in parallel), then each failed one again, one at a time; a
+            gamma that fails twice goes to `failures`."""
+            first = attempt(gs, 1, bar)
+            for g in sorted(first):
+                again = attempt([g], 2, bar)
+                if g in again:
+                    failures[g] = {"gamma": g, "stage": stage, "attempts": 2, "error": again[g].error,
+                                   "first_error": first[g].error}
+
+        from tqdm.auto import tqdm
+
+        with tqdm(total=len(todo), desc=f"{config.name} gamma sweep", disable=not progress,
+                  dynamic_ncols=True) as bar:
+            run_gammas(todo, "sweep", bar)
+
+        def view() -> dict[float, dict]:
+            return judged(done, rob.pool_adversaries)
+
+        def bisection_point(g: float) -> dict | None:
+            run_gammas([g], "bisection")
+            return done.get(g)
+
+        sweep_known = [g for g in gammas if g in done and judge(view()[g]) is not None]
+        bisect_gamma_star(done, sweep_known, bisection_point, rob.bisection_steps, judge, rob.pool_adversaries)
     final = view()
-    rows = [_row(final[g], accept) for g in gammas]
-    evaluated = sorted(done)
-    star = censored_gamma_star(gammas, [r["accepted"] for r in rows], accept.nominal_ok)
-    refined = censored_gamma_star(evaluated, [accept(final[g]) for g in evaluated], accept.nominal_ok)
-    ratios = [r["cost_ratio"] for r in rows]
-    cost_double = cost_double_gamma(gammas, ratios)
-    area = tradeoff_area(gammas, ratios)
-    tradeoff = [{"gamma": g, "effort": float(np.mean(done[g]["effort"])),
-                 "cost_ratio": accept.cost_ratio(done[g]["eval_cost"])} for g in evaluated]
+    rows = [_row(final[g], accept) if g in final else _failed_row(failures[g]) for g in gammas]
+    known = [r["gamma"] for r in rows if r["accepted"] is not None]
+    unjudged = [r["gamma"] for r in rows if r["accepted"] is None and r["status"] != "failed"]
+    failed = [r["gamma"] for r in rows if r["status"] == "failed"]
+    if not known:
+        raise RuntimeError(f"{config.name}: no gamma of the sweep could be judged (failed: "
+                           f"{', '.join(f'{g:g}' for g in failed) or 'none'}; not finite: "
+                           f"{', '.join(f'{g:g}' for g in unjudged) or 'none'}); the finished ones "
+                           f"are kept in {partial} (--resume retries the rest)")
+    note = None
+    if len(known) < len(gammas):
+        parts = [f"failed: {', '.join(f'{g:g}' for g in failed)}"] if failed else []
+        parts += [f"not finite: {', '.join(f'{g:g}' for g in unjudged)}"] if unjudged else []
+        note = f"from {len(known)} of {len(gammas)} sweep gammas ({'; '.join(parts)})"
+    evaluated = [g for g in sorted(done) if judge(final[g]) is not None]
+    star = censored_gamma_star(known, [r["accepted"] for r in rows if r["accepted"] is not None],
+                               accept.nominal_ok)
+    refined = censored_gamma_star(evaluated, [judge(final[g]) for g in evaluated], accept.nominal_ok)
+    ratios = [r["cost_ratio"] for r in rows if r["accepted"] is not None]
+    cost_double = cost_double_gamma(known, ratios)
+    area = tradeoff_area(known, ratios)
+    tradeoff = [{"gamma": g, "effort": _mean(done[g]["effort"]),
+                 "cost_ratio": accept.cost_ratio(np.asarray(done[g]["eval_cost"], dtype=float))}
+                for g in sorted(done)]
     timings["robustness"] = time.perf_counter() - tic
 
     figures = {"gamma_star": star.value, "gamma_star_censored": star.censored,
@@ -752,7 +902,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     _write_csv(run_dir / "robustness.csv", rows, figures)
     fig = plot_robustness(rows, nominal_cost, star, title=config.name, cost_double=cost_double,
                           tradeoff=tradeoff, nominal_success_rate=accept.nominal_success_rate,
-                          cost_factor=rob.cost_factor if rob.acceptance == "relative" else None)
+                          cost_factor=rob.cost_factor if rob.acceptance == "relative" else None, note=note)
     fig.savefig(run_dir / "robustness.png", dpi=120)
     if monitor is not None:
         for i, r in enumerate(rows):
@@ -765,22 +915,26 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
                 "robustness/cost_ratio": r["cost_ratio"],
                 "robustness/log10_gamma": float(np.log10(r["gamma"])),
             }
-            monitor.scalars({k: v for k, v in scalars.items() if math.isfinite(v)}, i)
+            monitor.scalars({k: v for k, v in scalars.items() if v is not None and math.isfinite(v)}, i)
             label = f"{r['gamma']:g}"
-            for j, h in enumerate(done[r["gamma"]]["history"]):
-                monitor.scalars({f"adversary_{label}/objective": float(np.mean(h["sample_objective"])),
-                                 f"adversary_{label}/policy_cost": float(np.mean(h["sample_policy_cost"]))}, j)
+            for j, h in enumerate(done[r["gamma"]]["history"] if r["gamma"] in done else []):
+                monitor.scalars({k: v for k, v in {
+                    f"adversary_{label}/objective": _mean(h["sample_objective"]),
+                    f"adversary_{label}/policy_cost": _mean(h["sample_policy_cost"])}.items()
+                    if math.isfinite(v)}, j)
         monitor.figure("robustness/chart", fig)
         monitor.flush()
     import matplotlib.pyplot as plt
 
     plt.close(fig)
     largest = rows[-1]
+    nominal_nonfinite = [k for k, v in nominal.items() if not np.all(np.isfinite(np.asarray(v, dtype=float)))]
     return _jsonable({
         "gammas": gammas,
         "per_gamma": rows,
         "nominal": nominal,
         "nominal_cost": nominal_cost,
+        "nominal_nonfinite": nominal_nonfinite,
         "nominal_success_rate": accept.nominal_success_rate,
         "nominal_eval_cost": accept.nominal_cost,
         "cost_floor": accept.cost_floor,
@@ -794,6 +948,11 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         "gamma_star": star.value,
         "gamma_star_censored": star.censored,
         "gamma_star_reason": star.reason,
+        "gamma_star_from": known,
+        "gamma_star_note": note,
+        "gammas_failed": failed,
+        "gammas_not_judged": unjudged,
+        "failures": [failures[g] for g in sorted(failures)],
         "gamma_star_refined": refined.value,
         "gamma_star_refined_censored": refined.censored,
         "robustness_margin": 1.0 / star.value,
@@ -801,6 +960,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         "gamma_cost_double_censored": cost_double.censored,
         "tradeoff_area": area,
         "tradeoff": tradeoff,
-        "largest_gamma_cost_ratio": largest["policy_cost"] / nominal_cost if nominal_cost else None,
-        "bisection": [[g, accept(final[g])] for g in evaluated if g not in gammas],
+        "largest_gamma_cost_ratio": (largest["policy_cost"] / nominal_cost
+                                     if nominal_cost and largest["policy_cost"] is not None else None),
+        "bisection": [[g, judge(final[g])] for g in sorted(done) if g not in gammas],
     })

@@ -7,13 +7,19 @@ Shapes lead with [M conditions, N samples, T steps, ...]:
 | X | [M, N, T, dX] | states x_0 .. x_{T-1} (x_t is the state the action u_t is taken in) |
 | U | [M, N, T, dU] | applied actions: the commands clamped to the actuators' range (`env.action_bounds`) |
 | clipped | [M, N, T] | whether any entry of the command u_t lay outside that range |
+| diverged | [M, N] | whether the sample's simulation diverged (then NaN from that step on) |
 | V | [M, N, T, dV] | disturbances (zeros without an adversary) |
 | X_final | [M, N, dX] | x_T, the state after the last action |
 | noise | [M, N, T, dU] | the standard-normal (smoothed) noise fed to the controller |
 | v_noise | [M, N, T, dV] | the same for the adversary (zeros without one) |
 
 The physics is stepped sample by sample with ``env.step_state`` (one environment per condition);
-the controllers are evaluated for all M x N samples at once at each step.
+the controllers are evaluated for all M x N samples at once at each step. A sample whose step
+raises dm-control's ``PhysicsError`` (``step_state`` does where MuJoCo raised a warning, such as
+its instability warning mjWARN_BADQACC) or returns a non-finite state has diverged: its states,
+actions and disturbances are NaN from that step on, it is not stepped again, and
+``Samples.diverged`` marks it. The other samples are unaffected; the GPS loop rejects the
+condition (docs/gps.md, "Faults").
 
 Every draw comes from the numpy Generator passed in: the control noise is drawn first, then (only
 when there is an adversary) the disturbance noise, so adding an adversary leaves the control noise
@@ -26,8 +32,10 @@ from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence, Union
 
 import numpy as np
+from dm_control.rl.control import PhysicsError
 from scipy.ndimage import gaussian_filter1d
 
+from gps_idg.errors import require
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
@@ -67,6 +75,10 @@ class NoiseConfig:
     scale: float = 1.0
     """Multiplier of the noise (1: the controller's own covariance; 0: noiseless rollouts)."""
 
+    def __post_init__(self) -> None:
+        require(self.smooth_noise_var >= 0, "smooth_noise_var", f"must be >= 0, got {self.smooth_noise_var}")
+        # (scale >= 0 is checked by the sections that hold a NoiseConfig: their field names it)
+
 
 @dataclass(frozen=True, eq=False)
 class Samples:
@@ -87,6 +99,9 @@ class Samples:
     """Disturbance noise used [M, N, T, dV] (zeros without an adversary)."""
     clipped: np.ndarray | None = None
     """[M, N, T] bool: the command u_t had an entry outside the actuator range (None: unknown)."""
+    diverged: np.ndarray | None = None
+    """[M, N] bool: the sample's simulation diverged; its arrays are NaN from the step that
+    diverged on (None: unknown)."""
 
     @property
     def X_all(self) -> np.ndarray:
@@ -178,7 +193,8 @@ def sample(
         x0: initial states [M, dX] (default each ``env.x0``).
 
     Returns:
-        Samples with X [M, N, T, dX], U, V, X_final, noise, v_noise.
+        Samples with X [M, N, T, dX], U, V, X_final, noise, v_noise, clipped and diverged (a
+        diverged sample is NaN from the step that diverged on; the others are unaffected).
     """
     M, T = len(envs), _horizon(envs, T)
     dU, dV = envs[0].dU, envs[0].dV
@@ -225,25 +241,42 @@ def _rollout(envs, policy, adversary, N, T, x0, eps_u, eps_v) -> Samples:
     U = np.empty((M, N, T, dU))
     clipped = np.zeros((M, N, T), dtype=bool)
     V = np.zeros((M, N, T, dV))
+    diverged = np.zeros((M, N), dtype=bool)
     x = np.broadcast_to(x0[:, None, :], (M, N, dX)).copy()
     for t in range(T):
         X[:, :, t] = x
         nu = eps_u[:, :, t] if eps_u is not None else (None if lg_u else zeros_u)
-        command = np.asarray(act(t, x, nu), dtype=np.float64)
+        with np.errstate(invalid="ignore"):  # (the NaN states of diverged samples)
+            command = np.asarray(act(t, x, nu), dtype=np.float64)
         u = np.clip(command, low, high)
         clipped[:, :, t] = np.any(u != command, axis=-1)
         U[:, :, t] = u
-        if adv is None:
-            for m, env in enumerate(envs):
-                for n in range(N):
-                    x[m, n] = env.step_state(x[m, n], u[m, n])
-        else:
+        v = None
+        if adv is not None:
             nv = eps_v[:, :, t] if eps_v is not None else (None if lg_v else zeros_v)
-            v = np.asarray(adv(t, x, nv), dtype=np.float64)
+            with np.errstate(invalid="ignore"):
+                v = np.asarray(adv(t, x, nv), dtype=np.float64)
             V[:, :, t] = v
-            for m, env in enumerate(envs):
-                for n in range(N):
-                    x[m, n] = env.step_state(x[m, n], u[m, n], v[m, n])
+        if diverged.any():
+            U[diverged, t] = np.nan
+            V[diverged, t] = np.nan
+            clipped[diverged, t] = False
+        for m, env in enumerate(envs):
+            for n in range(N):
+                if diverged[m, n]:
+                    continue
+                try:
+                    if v is None:
+                        x_next = env.step_state(x[m, n], u[m, n])
+                    else:
+                        x_next = env.step_state(x[m, n], u[m, n], v[m, n])
+                except PhysicsError:
+                    x_next = None
+                if x_next is None or not np.all(np.isfinite(x_next)):
+                    diverged[m, n] = True
+                    x[m, n] = np.nan
+                else:
+                    x[m, n] = x_next
     return Samples(
         X=X,
         U=U,
@@ -252,6 +285,7 @@ def _rollout(envs, policy, adversary, N, T, x0, eps_u, eps_v) -> Samples:
         noise=np.zeros((M, N, T, dU)) if eps_u is None else eps_u,
         v_noise=np.zeros((M, N, T, dV)) if eps_v is None else eps_v,
         clipped=clipped,
+        diverged=diverged,
     )
 
 

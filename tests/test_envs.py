@@ -17,11 +17,13 @@ from gps_idg import envs
 from gps_idg.envs import derivatives, peg_insertion, youbot
 
 TASKS = ('peg_insertion', 'youbot')
-# Fraction of the action range for the random conformance actions. Five seconds of independent
-# uniform +-100 N m torques spin the peg arm's light wrist up to ~1e3 rad/s, where 0.01 s RK4
-# occasionally diverges (dm-control then raises PhysicsError); a quarter of the range still
-# reaches ~100 rad/s.
-ACTION_SCALE = {'peg_insertion': 0.25, 'youbot': 1.0}
+# Action sequences of the conformance suite: `random` draws every action uniformly from the whole
+# action_spec(); `default` is dm_env's own sequence (20 steps of spec.generate_value(), the
+# minimum); `minimum` and `maximum` hold that end of the range for T + 3 steps (across an
+# episode end). Integrated in single 0.01 s RK4 steps whatever the speed, 20 steps of the peg's
+# minimum made its physics diverge after 7 control steps (mjWARN_BADQVEL), the maximum after 16
+# (docs/envs.md).
+SEQUENCES = ('random', 'default', 'minimum', 'maximum')
 
 
 def _conditions(name):
@@ -29,30 +31,50 @@ def _conditions(name):
     return list(range(env.num_conditions)) + list(env.held_out_conditions)
 
 
-def _conformance_case(name, condition, options):
+def _conformance_case(name, condition, options, sequence):
     class Case(test_utils.EnvironmentTestMixin, unittest.TestCase):
         def make_object_under_test(self):
             return envs.make(name, condition, seed=0, **options)
 
         def make_action_sequence(self):
+            if sequence == 'default':
+                yield from super().make_action_sequence()
+                return
             spec = self.environment.action_spec()
             rng = np.random.default_rng(condition)
             for _ in range(self.environment.T + 3):  # crosses an episode end
-                yield ACTION_SCALE[name] * rng.uniform(spec.minimum, spec.maximum)
+                if sequence == 'random':
+                    yield rng.uniform(spec.minimum, spec.maximum)
+                else:
+                    yield np.array(spec.minimum if sequence == 'minimum' else spec.maximum)
 
-    Case.__name__ = f'TestConformance_{name}_{condition}{"_" if options else ""}' + '_'.join(
+    Case.__name__ = f'TestConformance_{name}_{condition}_{sequence}{"_" if options else ""}' + '_'.join(
         f'{k}_{v}' for k, v in options.items())
     Case.__qualname__ = Case.__name__
     return Case
 
 
-for _name in TASKS:
-    for _condition in _conditions(_name):
-        _case = _conformance_case(_name, _condition, {})
-        globals()[_case.__name__] = _case
-_case = _conformance_case('youbot', 3, {'conditions': 'four'})
-globals()[_case.__name__] = _case
+for _sequence in SEQUENCES:
+    for _name in TASKS:
+        for _condition in _conditions(_name):
+            _case = _conformance_case(_name, _condition, {}, _sequence)
+            globals()[_case.__name__] = _case
+    _case = _conformance_case('youbot', 3, {'conditions': 'four'}, _sequence)
+    globals()[_case.__name__] = _case
 del _case
+
+
+def test_default_conformance_sequence_is_the_minimum():
+    """dm_env's own sequence holds spec.generate_value(), the minimum torque of every joint."""
+    for name in TASKS:
+        case = _conformance_case(name, 0, {}, 'default')('test_reset')
+        case.setUp()
+        actions = list(case.make_action_sequence())
+        case.tearDown()
+        spec = envs.make(name).action_spec()
+        assert len(actions) == 20
+        for a in actions:
+            np.testing.assert_array_equal(a, spec.minimum)
 
 
 # ------------------------------------------------------------------------ helpers
@@ -170,6 +192,56 @@ def test_set_state_recomputes_derived_entries(name):
     np.testing.assert_allclose(env.state(), x, atol=1e-12)
     with pytest.raises(ValueError):
         env.set_state(np.zeros(env.dX + 1))
+
+
+# ------------------------------------------------------------------------ extreme actions
+@pytest.mark.parametrize('name', TASKS)
+def test_held_extreme_actions_stay_finite(name):
+    """Any action inside action_spec() held for a full episode keeps the simulation finite: both
+    ends of the range and random corners of it, on every condition, through step_state and
+    (for the two ends) dm_env's step."""
+    rng = np.random.default_rng(11)
+    for condition in _conditions(name):
+        env = envs.make(name, condition)
+        spec = env.action_spec()
+        corners = [spec.minimum, spec.maximum] + [
+            np.where(rng.random(env.dU) < 0.5, spec.minimum, spec.maximum) for _ in range(6)]
+        for i, u in enumerate(corners):
+            x = env.x0
+            for _ in range(env.T):
+                x = env.step_state(x, u)  # raises PhysicsError on a MuJoCo warning
+                assert np.all(np.isfinite(x))
+            if i < 2:
+                env.reset()
+                for _ in range(env.T):
+                    ts = env.step(u)
+                assert ts.last()
+                np.testing.assert_array_equal(env.state(), x)  # step and step_state agree
+
+
+@pytest.mark.parametrize('name', TASKS)
+def test_step_state_reports_divergence_as_step_does(name):
+    """A diverging step (here a huge disturbance, which is not bounded) raises dm-control's
+    PhysicsError from step_state and linearize as from step, instead of returning the rest
+    state MuJoCo resets to; a non-finite state does too; the next step is unaffected."""
+    env = envs.make(name)
+    x, u = env.x0, np.zeros(env.dU)
+    v = np.full(env.dV, 1e12)
+    env.reset()
+    with pytest.raises(control.PhysicsError, match='mjWARN_BAD'):
+        env.step(u, v)
+    with pytest.raises(control.PhysicsError, match='mjWARN_BAD'):
+        env.step_state(x, u, v)
+    with pytest.raises(control.PhysicsError, match='mjWARN_BAD'):
+        env.step_state(np.stack([x, x]), u, np.stack([np.zeros(env.dV), v]))
+    with pytest.raises(control.PhysicsError, match='mjWARN_BAD'):
+        env.linearize(x[None], u[None], v[None])
+    bad = x.copy()
+    bad[0] = np.nan
+    with pytest.raises(control.PhysicsError):
+        env.step_state(bad, u)
+    # the counters are cleared per step: an ordinary step afterwards is the same as on a fresh env
+    np.testing.assert_array_equal(env.step_state(x, u), envs.make(name).step_state(x, u))
 
 
 # ------------------------------------------------------------------------ disturbance

@@ -100,8 +100,9 @@ def test_gps_improves_the_peg_cost(algorithm):
         assert np.all(np.isfinite(records[-1]["train_cost"]))
 
 
-def test_failed_c_step_keeps_the_reference_controller():
-    """A condition whose Q_uu cannot be made PD keeps its reference; the others take their step."""
+def test_failed_c_step_keeps_the_previous_controller():
+    """A condition whose Q_uu cannot be made PD keeps its previous controller and eta (kl NaN,
+    the step rule skips it next iteration); the others take their step."""
     from gps_idg.algorithms import cstep as cstep_lib
     from gps_idg.algorithms.gps import LocalControllers
     from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
@@ -111,19 +112,22 @@ def test_failed_c_step_keeps_the_reference_controller():
     Fm, fv, Cm, cv, _, _ = _random_problem(rng, M=M, T=T, dX=dX, dU=dU)
     Cm[1, :, dX:, dX:] = -1e30  # hopelessly concave in u: no eta can fix it
     ref = LinearGaussianPolicy(np.zeros((M, T, dU, dX)), np.zeros((M, T, dU)), np.ones((M, T, dU, dU)))
+    previous = LinearGaussianPolicy(np.zeros((M, T, dU, dX)), np.full((M, T, dU), 0.3), np.ones((M, T, dU, dU)))
     from gps_idg.algorithms.dynamics import DynamicsConfig
 
-    local = LocalControllers(ref, DynamicsConfig(prior=None), rng, 0.5, 1.0, 1.0,
+    local = LocalControllers(previous, DynamicsConfig(prior=None), rng, 0.5, 1.0, 1.0,
                              cstep_lib.StepSizeConfig(), cstep_lib.CStepConfig(max_eta=1e8))
     local.dynamics = LinearGaussianDynamics(
         Fm=Fm, fv=fv, dyn_covar=np.broadcast_to(0.01 * np.eye(dX), (M, T, dX, dX)).copy(),
         x0mu=np.zeros((M, dX)), x0sigma=np.broadcast_to(np.eye(dX), (M, dX, dX)).copy())
-    with pytest.warns(RuntimeWarning, match="condition 1: Q_uu is not positive definite"):
+    with pytest.warns(RuntimeWarning, match="condition 1: Q_uu is not positive definite.*keeps its previous"):
         res = local.c_step(ref, Cm, cv)
-    assert local.failed.tolist() == [False, True]
-    np.testing.assert_array_equal(local.controllers.K[1], ref.K[1])
+    assert local.failed.tolist() == [False, True] and "not positive definite" in local.failure[1]
+    np.testing.assert_array_equal(local.controllers.k[1], previous.k[1])  # not the reference's 0
+    np.testing.assert_array_equal(local.controllers.K[1], previous.K[1])
     assert res.converged[0] and not res.converged[1]
-    assert not np.allclose(local.controllers.k[0], 0.0)
+    assert res.eta[1] == 1.0 and np.isnan(res.kl[1]) and local.hold.tolist() == [False, True]
+    assert not np.allclose(local.controllers.k[0], 0.3)
 
 
 def test_substituting_the_adversary_is_exact_on_the_closed_loop():

@@ -7,7 +7,7 @@ import pytest
 
 from gps_idg import sampling
 from gps_idg.algorithms.cstep import CStepConfig, StepSizeConfig
-from gps_idg.algorithms.dynamics import DynamicsConfig, LinearGaussianDynamics
+from gps_idg.algorithms.dynamics import DynamicsConfig, GMMPriorConfig, LinearGaussianDynamics
 from gps_idg.algorithms.gps import GPS, GPSConfig, GuardConfig, LocalControllers, diverged
 from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
 from gps_idg.policies.neural import SStepConfig
@@ -288,3 +288,292 @@ def test_sstep_data_options_add_states(monkeypatch):
     assert seen == [(2, N, 20), (2, N, 20), (2, 2 * N + R, 20), (2, 2 * N + R, 20)]
     assert gps.policy_states.shape == (2, R, 20, gps.dX)
     assert len(gps.sstep_states) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Faults inside GPS: every per-condition failure keeps that condition's previous controller
+# ---------------------------------------------------------------------------------------------
+# Each fault is injected through the real code: a real fitted dynamics object, a real sample
+# array, a real C-step input or a real mixture buffer is corrupted, or the real physics diverges;
+# the real sampler, dynamics fit, C-step and loop then meet it.
+
+FAULT_TASK = TaskConfig(T=15, train_conditions=(0, 1), heldout_conditions=())
+WITH_PRIOR = {**SMALL, "dynamics": DynamicsConfig(prior=GMMPriorConfig(max_clusters=4))}
+
+
+def _corrupt_one_sample(monkeypatch, condition, sample=1, when=lambda call: True):
+    """The real sampler, with one entry of one sample of `condition` set to NaN in its output
+    on the training rollouts (N = SMALL's num_samples) of the iterations `when` picks."""
+    real = sampling.sample
+    calls = []
+
+    def sample_then_corrupt(*args, **kwargs):
+        s = real(*args, **kwargs)
+        if s.N == SMALL["num_samples"]:
+            calls.append(len(calls))
+            if when(calls[-1]):
+                s.X[condition, sample, 7, 3] = np.nan
+        return s
+
+    monkeypatch.setattr(sampling, "sample", sample_then_corrupt)
+
+
+def test_nan_in_one_sample_at_the_first_iteration_is_a_condition_failure(monkeypatch):
+    """A NaN in one sample of condition 1 on the first iteration (no accepted samples to fall
+    back on): condition 1 learns nothing this iteration, keeps its controller and its model is
+    untouched; condition 0 and the network learn on; next iteration condition 1 starts."""
+    _corrupt_one_sample(monkeypatch, 1, when=lambda call: call == 0)
+    gps = GPS(GPSConfig(algorithm="mdgps", **WITH_PRIOR), FAULT_TASK, seed=0)
+    initial = gps.local.controllers
+    with pytest.warns(RuntimeWarning, match="condition 1: step rejected \\(non-finite states"):
+        rec = gps.iteration()
+    assert rec["rejected"].tolist() == [False, True]
+    assert rec["cstep_failed"].tolist() == [False, True]
+    assert "no accepted samples" in rec["failure_reason"][1] and rec["failure_reason"][0] == ""
+    np.testing.assert_array_equal(gps.local.controllers.k[1], initial.k[1])
+    np.testing.assert_array_equal(gps.local.controllers.K[1], initial.K[1])
+    assert not np.array_equal(gps.local.controllers.k[0], initial.k[0])
+    assert gps.local.fitted.tolist() == [True, False] and gps.local.models[1].dynamics is None
+    assert gps.local.models[1].prior.X is None  # nothing reached condition 1's dynamics buffer
+    assert np.isnan(rec["kl"][1]) and np.isfinite(rec["kl"][0])
+    assert np.isfinite(rec["cost_mean"]) and np.isnan(rec["cost_per_condition"][1])
+    # the network trained on condition 0 alone and is finite
+    for p in gps.policy.parameters():
+        assert np.all(np.isfinite(p.detach().numpy()))
+    rec = gps.iteration()  # clean samples: condition 1 is accepted and takes its first step
+    assert not rec["rejected"].any() and not rec["cstep_failed"].any()
+    assert gps.local.fitted.all()
+    assert not np.array_equal(gps.local.controllers.k[1], initial.k[1])
+
+
+def test_nan_in_one_sample_later_restores_the_previous_controller(monkeypatch):
+    _corrupt_one_sample(monkeypatch, 1, when=lambda call: call == 1)
+    gps = GPS(GPSConfig(algorithm="traj_opt", guard=GuardConfig(enabled=False), **WITH_PRIOR), FAULT_TASK, seed=0)
+    accepted = gps.local.controllers  # they produce the accepted samples of iteration 0
+    gps.iteration()
+    buffer = gps.local.models[1].prior.X.copy()
+    dynamics = gps.local.dynamics_of(1)
+    with pytest.warns(RuntimeWarning, match="condition 1: step rejected .*previous controller is restored"):
+        rec = gps.iteration()  # with the guard off, too
+    assert rec["rejected"].tolist() == [False, True]
+    assert "non-finite" in rec["rejected_reason"][1]
+    # as for any rejected step: the controller of its last accepted samples
+    np.testing.assert_array_equal(gps.local.controllers.k[1], accepted.k[1])
+    assert gps.local.step_mult[1] == gps.config.step.min_step_mult
+    assert np.all(np.isfinite(gps.accepted["samples"].X))
+    np.testing.assert_array_equal(gps.local.models[1].prior.X, buffer)  # no refit on the NaN
+    np.testing.assert_array_equal(gps.local.dynamics_of(1).Fm, dynamics.Fm)
+
+
+def test_exploding_disturbance_is_caught_by_the_rollout_and_rejected():
+    """Robust GPS with an unbounded disturbance: condition 1's adversary pushes 1e12 N m, MuJoCo
+    raises its instability warning, the rollout marks those samples diverged (NaN) instead of
+    carrying MuJoCo's reset state into the dynamics fit, and the condition keeps its previous
+    controller and adversary; condition 0 learns on."""
+    from gps_idg.algorithms.gps import GameConfig
+
+    cfg = GPSConfig(algorithm="mdgps_idg", game=GameConfig(max_disturbance=0.0, gamma=1e3), **WITH_PRIOR)
+    gps = GPS(cfg, FAULT_TASK, seed=0)
+    accepted, accepted_adversary = gps.local.controllers, gps.adversary  # iteration 0's pair
+    gps.iteration()
+    sampled, adversary = gps.local.controllers, gps.adversary
+    buffer = gps.local.models[1].prior.X.copy()
+    k = adversary.k.copy()
+    k[1] = 1e12
+    gps.adversary = LinearGaussianPolicy(adversary.K, k, adversary.pol_covar)
+    with pytest.warns(RuntimeWarning, match="condition 1: step rejected \\(the simulation diverged in 3 of 3"):
+        rec = gps.iteration()
+    assert rec["rejected"].tolist() == [False, True]
+    # the pair that produced condition 1's last accepted samples
+    np.testing.assert_array_equal(gps.local.controllers.k[1], accepted.k[1])
+    np.testing.assert_array_equal(gps.adversary.k[1], accepted_adversary.k[1])
+    np.testing.assert_array_equal(gps.local.models[1].prior.X, buffer)
+    assert np.all(np.isfinite(gps.adversary.k)) and np.all(np.isfinite(gps.local.controllers.k))
+    assert rec["game_bounded"][0]
+    assert not np.array_equal(gps.local.controllers.k[0], sampled.k[0])
+    assert not gps.iteration()["rejected"].any()  # the restored pair samples fine again
+
+
+def test_failed_mixture_fit_keeps_the_previous_controller_and_model():
+    """Condition 1's dynamics-prior buffer holds a NaN (as diverged samples once put there): the
+    real scikit-learn mixture fit of the next iteration raises; condition 1 keeps its previous
+    controller, its model is restored as it was, condition 0 learns on."""
+    gps = GPS(GPSConfig(algorithm="mdgps", **WITH_PRIOR), FAULT_TASK, seed=0)
+    gps.iteration()
+    before = gps.local.controllers
+    model = gps.local.models[1]
+    model.prior.X[0, 3, 2] = np.nan  # the corrupted buffer entry
+    buffered = model.prior.X.copy()
+    dynamics = gps.local.dynamics_of(1)
+    with pytest.warns(RuntimeWarning, match="condition 1: its dynamics fit failed \\(ValueError"):
+        rec = gps.iteration()
+    assert rec["cstep_failed"].tolist() == [False, True] and not rec["rejected"].any()
+    assert "dynamics fit failed" in rec["failure_reason"][1]
+    np.testing.assert_array_equal(gps.local.controllers.k[1], before.k[1])
+    np.testing.assert_array_equal(gps.local.models[1].prior.X, buffered)  # the model as it was
+    np.testing.assert_array_equal(gps.local.dynamics_of(1).Fm, dynamics.Fm)
+    assert gps.local.hold[1]  # the step rule skips condition 1 next iteration
+    assert not np.array_equal(gps.local.controllers.k[0], before.k[0])
+
+
+def _c_step_inputs(gps):
+    """Real C-step inputs of the next iteration: samples of the current controllers, the fitted
+    dynamics and the cost expansion (what GPS._iteration computes)."""
+    from gps_idg.algorithms.gps import expand_cost, fold_final_cost
+
+    s = sampling.sample(gps.envs, gps.local.controllers, 3, gps.rng, gps.config.noise,
+                        adversary=None if gps.adversary is None else gps.adversary)
+    W = np.concatenate([s.U, s.V], axis=-1) if gps.game else s.U
+    gps.local.fit_dynamics(s.X_all, W)
+    run, fin = gps._cost(gps.costs, s.X_all, s.U, s.V if gps.game else None)
+    Cm, cv, _ = fold_final_cost(expand_cost(run, fin, s.X_all, W), gps.local.dynamics)
+    return Cm, cv
+
+
+def _clone(local):
+    import copy
+
+    return copy.deepcopy(local)
+
+
+@pytest.mark.parametrize("game", [False, True])
+def test_nan_in_the_fitted_dynamics_fails_that_condition_only(game):
+    """A NaN in condition 1's real fitted dynamics: the real (game) C-step rejects it with a
+    ValueError; condition 1 keeps its previous controller (and adversary) and eta, condition 0
+    gets what the uncorrupted step gives it."""
+    from gps_idg.algorithms.dynamics import LinearGaussianDynamics
+    from gps_idg.algorithms.gps import GameConfig
+
+    algo = GPSConfig(algorithm="mdgps_idg", game=GameConfig(gamma=1e3), **SMALL) if game else \
+        GPSConfig(algorithm="traj_opt", **SMALL)
+    gps = GPS(algo, FAULT_TASK, seed=0)
+    gps.iteration()
+    Cm, cv = _c_step_inputs(gps)
+    clean = _clone(gps.local)
+    d = gps.local.dynamics
+    Fm = d.Fm.copy()
+    Fm[1, 4, 2, 3] = np.nan
+    gps.local.dynamics = LinearGaussianDynamics(Fm=Fm, fv=d.fv, dyn_covar=d.dyn_covar, x0mu=d.x0mu,
+                                                x0sigma=d.x0sigma)
+    before, eta = gps.local.controllers, gps.local.eta.copy()
+    ref = gps.local.controllers
+    if game:
+        from gps_idg.algorithms.game_cstep import kl_constrained_game_step
+        from gps_idg.algorithms import cstep
+
+        eps = cstep.kl_epsilon(gps.local.kl_step, gps.local.step_mult, ref.T)
+        with pytest.raises(ValueError, match="Fm is not finite"):
+            kl_constrained_game_step(gps.local.dynamics, Cm, cv, ref, eps, gps.local.eta, gps.game_cstep)
+        with pytest.warns(RuntimeWarning, match="condition 1: its C-step failed \\(ValueError"):
+            res = gps.local.game_step(ref, Cm, cv, gps.game_cstep, adversary=gps.adversary)
+        want = clean.game_step(ref, Cm, cv, gps.game_cstep, adversary=gps.adversary)
+        np.testing.assert_array_equal(res.adversary.k[1], gps.adversary.k[1])
+        np.testing.assert_allclose(res.adversary.k[0], want.adversary.k[0], rtol=1e-6, atol=1e-9)
+        assert res.bounded.tolist() == [True, False]
+    else:
+        with pytest.warns(RuntimeWarning, match="condition 1: its C-step failed \\(ValueError"):
+            res = gps.local.c_step(ref, Cm, cv)
+        want = clean.c_step(ref, Cm, cv)
+    assert gps.local.failed.tolist() == [False, True] and "Fm is not finite" in gps.local.failure[1]
+    np.testing.assert_array_equal(gps.local.controllers.k[1], before.k[1])
+    np.testing.assert_array_equal(gps.local.controllers.K[1], before.K[1])
+    np.testing.assert_allclose(gps.local.controllers.k[0], want.policy.k[0], rtol=1e-6, atol=1e-9)
+    assert gps.local.eta[1] == eta[1] and np.isnan(res.kl[1]) and np.isfinite(res.kl[0])
+    assert gps.local.hold.tolist() == [False, True]
+
+
+def _ill_conditioned_covariance(dU, rng):
+    """A covariance that LinearGaussianPolicy accepts (its Cholesky factor exists) but whose
+    precision is numerically indefinite (eigenvalues from 1e-18 to 1): a nearly deterministic
+    controller, the kind a policy linearisation can produce."""
+    from gps_idg.algorithms import lqr
+
+    for _ in range(5000):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        S3 = Q @ np.diag(10.0 ** rng.uniform(-18, 0, 3)) @ Q.T
+        S = np.eye(dU)
+        S[:3, :3] = 0.5 * (S3 + S3.T)
+        try:
+            p = LinearGaussianPolicy(np.zeros((1, dU, 1)), np.zeros((1, dU)), S[None])
+        except np.linalg.LinAlgError:
+            continue
+        try:
+            np.linalg.cholesky(lqr.sym(p.inv_pol_covar[0]))
+        except np.linalg.LinAlgError:
+            return S
+    raise AssertionError("no such covariance found")
+
+
+def test_linalg_error_in_the_c_step_fails_that_condition_only():
+    """Condition 1's reference controller is nearly deterministic: the real C-step's KL raises
+    numpy's LinAlgError (not a NonPositiveDefiniteError); condition 1 keeps its previous
+    controller, condition 0 takes its step."""
+    from gps_idg.algorithms import cstep
+
+    gps = GPS(GPSConfig(algorithm="traj_opt", **SMALL), FAULT_TASK, seed=0)
+    gps.iteration()
+    Cm, cv = _c_step_inputs(gps)
+    c = gps.local.controllers
+    cov = np.array(c.pol_covar)
+    cov[1] = _ill_conditioned_covariance(gps.dU, np.random.default_rng(0))
+    ref = LinearGaussianPolicy(c.K, c.k, cov)  # a valid controller: its covariance is PD
+    eps = cstep.kl_epsilon(gps.local.kl_step, gps.local.step_mult, ref.T)
+    with pytest.raises(np.linalg.LinAlgError):
+        cstep.kl_constrained_step(gps.local.dynamics, Cm, cv, ref, eps, gps.local.eta, gps.local.cstep_config)
+    clean = _clone(gps.local)
+    with pytest.warns(RuntimeWarning, match="condition 1: its C-step failed \\(LinAlgError"):
+        res = gps.local.c_step(ref, Cm, cv)
+    assert gps.local.failed.tolist() == [False, True]
+    np.testing.assert_array_equal(gps.local.controllers.k[1], c.k[1])
+    want = clean.c_step(LinearGaussianPolicy(c.K, c.k, c.pol_covar), Cm, cv)
+    np.testing.assert_allclose(gps.local.controllers.k[0], want.policy.k[0], rtol=1e-6, atol=1e-9)
+    assert res.converged[0] and not res.converged[1]
+
+
+def test_no_condition_left_stops_the_run_with_one_line(monkeypatch):
+    from gps_idg.algorithms.gps import NoConditionLeftError
+
+    real = sampling.sample
+
+    def all_nan(*args, **kwargs):
+        s = real(*args, **kwargs)
+        s.X[:, 0, 5, 0] = np.nan
+        return s
+
+    monkeypatch.setattr(sampling, "sample", all_nan)
+    gps = GPS(GPSConfig(algorithm="mdgps", **SMALL), FAULT_TASK, seed=0)
+    with pytest.warns(RuntimeWarning), pytest.raises(NoConditionLeftError) as err:
+        gps.iteration()
+    message = str(err.value)
+    assert "\n" not in message and message.startswith("GPS iteration 0: no condition can go on")
+    assert "condition 0: non-finite states or actions" in message and "condition 1:" in message
+    import pickle
+
+    assert str(pickle.loads(pickle.dumps(err.value))) == message
+
+
+def test_a_diverging_sample_is_marked_and_the_others_are_untouched():
+    """The rollout checks every step: where step_state raises PhysicsError (MuJoCo's warning)
+    the sample is NaN from there on and `diverged`; every other sample is what it would be."""
+    envs = make_envs(FAULT_TASK, (0, 1), 0)
+
+    def push(kick):
+        def act(t, x, noise):
+            v = np.zeros(x.shape[:-1] + (7,))
+            if kick and t == 4:
+                v[1, 2, 6] = 1e12  # condition 1, sample 2, wrist roll
+            return v
+        return act
+
+    policy = lambda t, x, noise: np.full(x.shape[:-1] + (7,), 5.0)
+    a = sampling.sample(envs, policy, 3, np.random.default_rng(0), adversary=push(True))
+    b = sampling.sample(envs, policy, 3, np.random.default_rng(0), adversary=push(False))
+    assert a.diverged.tolist() == [[False, False, False], [False, False, True]]
+    assert np.all(np.isnan(a.X[1, 2, 5:])) and np.all(np.isfinite(a.X[1, 2, :5]))
+    assert np.all(np.isnan(a.U[1, 2, 5:])) and np.all(np.isnan(a.X_final[1, 2]))
+    keep = np.ones((2, 3), dtype=bool)
+    keep[1, 2] = False
+    np.testing.assert_array_equal(a.X[keep], b.X[keep])
+    from gps_idg.algorithms.gps import sample_faults
+
+    assert sample_faults(a, np.zeros(2)) == ["", "the simulation diverged in 1 of 3 samples"]

@@ -54,6 +54,7 @@ def test_model_facts(env):
             assert bool(act.ctrllimited[0]) == limited
         np.testing.assert_allclose(model.actuator(name).ctrlrange, (-100, 100))
     # link lengths: elbow 0.4 m past the shoulder, wrist 0.321 m past the elbow, tool 0.18 m
+    assert model.nu == 14 and env.physics.substep_feedback.indices.size == 0  # it sets no control
     np.testing.assert_allclose(model.body('elbow_flex_link').pos, (0.4, 0, 0))
     np.testing.assert_allclose(model.body('wrist_flex_link').pos, (0.321, 0, 0))
     np.testing.assert_allclose(model.body('tool_frame').pos, (0.18, 0, 0))
@@ -64,6 +65,89 @@ def test_model_facts(env):
     assert model.body('tool_frame').mass[0] == pytest.approx(expected_mass)
     np.testing.assert_allclose(model.site('peg_bottom').pos, (0, 0, -0.15))
     np.testing.assert_allclose(model.site('peg_top').pos, (0, 0, 0.15))
+
+
+# ------------------------------------------------------------------------ fast motion
+def _native(env, x, us):
+    """The trajectory [qpos, qvel] of MuJoCo's own mj_step on the same model: one 0.01 s RK4
+    step per physics step, whatever the speed (the integration before the subdivided steps)."""
+    model = env.physics.model.ptr
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = x[:7], x[7:14]
+    out = []
+    for u in us:
+        data.ctrl[:] = 0.0
+        data.ctrl[:7] = u
+        mujoco.mj_step(model, data, env.n_sub_steps)
+        out.append(np.concatenate([data.qpos, data.qvel]))
+    return np.array(out), data
+
+
+def test_motion_below_150_rad_s_is_mujocos_own_step_to_the_last_bit(env):
+    """Below 1.5 rad per RK4 step (150 rad/s) on every joint, step_state is MuJoCo's own single
+    0.01 s RK4 step, bit for bit, on trajectories of random torques up to a fifth of the range
+    (joint speeds up to about 90 rad/s, so the comparison is not vacuous)."""
+    rng = np.random.default_rng(4)
+    fastest = 0.0
+    for scale in (0.02, 0.2):
+        us = scale * rng.uniform(-100, 100, (60, 7))
+        x, ours = env.x0, []
+        for u in us:
+            x = env.step_state(x, u)
+            ours.append(x[:14])
+        ours = np.array(ours)
+        assert np.abs(ours[:, 7:]).max() < 150.0
+        np.testing.assert_array_equal(ours, _native(env, env.x0, us)[0])
+        fastest = max(fastest, np.abs(ours[:, 7:]).max())
+    assert fastest > 50.0
+
+
+def test_fast_motion_is_integrated_in_shorter_rk4_steps(env):
+    """From 150 rad/s on, a physics step is n = ceil(max |qdot| dt / 1.5 rad) RK4 steps of
+    dt / n: at 400 rad/s on the wrist roll, three steps of dt / 3; the timestep is restored."""
+    substeps = env.physics.substep_feedback
+    model = env.physics.model.ptr
+    x = env.x0.copy()
+    x[13] = 400.0  # wrist roll
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = x[:7], x[7:14]
+    assert substeps.substeps(model, data) == 3
+    data.qvel[6] = 149.0
+    assert substeps.substeps(model, data) == 1
+    data.qvel[6] = -151.0
+    assert substeps.substeps(model, data) == 2
+    u = np.full(7, 30.0)
+    got = env.step_state(x, u)
+    assert model.opt.timestep == 0.01
+    # the same by hand: MuJoCo's RK4 with the timestep divided, the rule evaluated per step
+    data.qpos[:], data.qvel[:] = x[:7], x[7:14]
+    data.ctrl[:] = 0.0
+    data.ctrl[:7] = u
+    counts = []
+    for _ in range(env.n_sub_steps):
+        n = int(np.ceil(np.abs(data.qvel).max() * 0.01 / pi.MAX_TURN_PER_STEP))
+        counts.append(n)
+        model.opt.timestep = 0.01 / n
+        mujoco.mj_step(model, data, n)
+        model.opt.timestep = 0.01
+    np.testing.assert_array_equal(got[:14], np.concatenate([data.qpos, data.qvel]))
+    assert counts[0] == 3
+
+
+def test_held_maximum_torque_diverges_in_single_steps_and_not_in_short_ones():
+    """The full torque held on every joint: with one 0.01 s RK4 step per physics step the roll
+    joints spin up to several radians per step and MuJoCo raises its instability warning within
+    20 control steps (the old divergence); integrated in shorter steps the episode stays finite,
+    with the wrist near tau / damping = 1000 rad/s."""
+    env = envs.make('peg_insertion', 2)
+    for u in (np.full(7, 100.0), np.full(7, -100.0)):
+        _, data = _native(env, env.x0, np.tile(u, (20, 1)))
+        assert data.warning.number.sum() > 0
+        x, fastest = env.x0, 0.0
+        for _ in range(env.T):
+            x = env.step_state(x, u)
+            fastest = max(fastest, np.abs(x[7:14]).max())
+        assert np.all(np.isfinite(x)) and fastest > 500.0
 
 
 def test_only_the_peg_collides(env):

@@ -22,8 +22,10 @@ the C-step sees folded into the last step through the fitted dynamics (`fold_fin
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Literal, Sequence
 
@@ -49,7 +51,43 @@ __all__ = [
     "fold_final_cost",
     "LocalControllers",
     "GPS",
+    "NoConditionLeftError",
 ]
+
+_FAULTS = (ValueError, ArithmeticError)
+"""What a per-condition failure of the numerics raises: ValueError (the C-step's non-finite input
+and `NonPositiveDefiniteError`, numpy's LinAlgError, scikit-learn's failed mixture fit) and
+ArithmeticError (FloatingPointError, OverflowError). Anything else is a bug and propagates."""
+
+
+class NoConditionLeftError(RuntimeError):
+    """No condition can go on: none has accepted samples and fitted dynamics to continue from
+    (docs/gps.md, "Faults"). The message is one line, naming each condition's failure."""
+
+    def __init__(self, iteration: int, failures: Sequence[str]):
+        self.iteration = int(iteration)
+        self.failures = [_one_line(f) for f in failures]
+        detail = "; ".join(f"condition {m}: {f or 'failed'}" for m, f in enumerate(self.failures))
+        super().__init__(f"GPS iteration {self.iteration}: no condition can go on ({detail})")
+
+    def __reduce__(self):  # picklable across worker processes
+        return (type(self), (self.iteration, self.failures))
+
+
+def _one_line(text: object) -> str:
+    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+def _describe(err: BaseException) -> str:
+    """An exception as one line: its type and message."""
+    return _one_line(f"{type(err).__name__}: {err}")
+
+
+def _fatal(err: BaseException) -> bool:
+    """An invalid setting (ConfigError) is not a per-condition failure."""
+    from gps_idg.config import ConfigError
+
+    return isinstance(err, ConfigError)
 
 
 @dataclass(frozen=True)
@@ -69,6 +107,10 @@ class DisturbanceConfig:
     def __post_init__(self) -> None:
         require(self.init_std > 0, "init_std", f"must be > 0, got {self.init_std}")
         require(self.max_disturbance >= 0, "max_disturbance", f"must be >= 0, got {self.max_disturbance}")
+        require(self.penalty in ("quadratic", "cosh"), "penalty",
+                f"must be 'quadratic' or 'cosh', got {self.penalty!r}")
+        require(all(w >= 0 for w in self.penalty_weights), "penalty_weights",
+                f"must be >= 0, got {self.penalty_weights}")
 
 
 @dataclass(frozen=True)
@@ -127,6 +169,24 @@ class GuardConfig:
                 f"must be > 1, got {self.max_prediction_error_ratio}")
 
 
+def sample_faults(samples: sampling.Samples, cost: np.ndarray) -> list[str]:
+    """[M] why each condition's samples cannot be learnt from ("" if they can): a simulation
+    that diverged (the sampler's `Samples.diverged`: MuJoCo's warning), or non-finite states,
+    actions or cost. Checked on every iteration's samples, whatever `GuardConfig` says."""
+    M, N = samples.M, samples.N
+    finite = np.isfinite(samples.X_all).all(axis=(1, 2, 3)) & np.isfinite(samples.U).all(axis=(1, 2, 3))
+    if samples.V is not None and samples.V.size:
+        finite &= np.isfinite(samples.V).all(axis=(1, 2, 3))
+    gone = np.zeros((M, N), dtype=bool) if samples.diverged is None else np.asarray(samples.diverged, dtype=bool)
+    reasons = [""] * M
+    for m in range(M):
+        if gone[m].any():
+            reasons[m] = f"the simulation diverged in {int(gone[m].sum())} of {N} samples"
+        elif not finite[m] or not np.isfinite(cost[m]):
+            reasons[m] = "non-finite states or actions"
+    return reasons
+
+
 def diverged(samples: sampling.Samples, cost: np.ndarray, prediction_error: np.ndarray,
              accepted_cost: np.ndarray, accepted_prediction_error: np.ndarray,
              config: GuardConfig, floor: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
@@ -140,8 +200,7 @@ def diverged(samples: sampling.Samples, cost: np.ndarray, prediction_error: np.n
       floor: [M] the lower bound of each condition's total cost (NaN or None: unknown).
     """
     M = samples.M
-    reasons = [""] * M
-    finite = np.isfinite(samples.X_all).all(axis=(1, 2, 3)) & np.isfinite(samples.U).all(axis=(1, 2, 3))
+    reasons = sample_faults(samples, cost)
     clipped = samples.clipped_share
     floor = np.full(M, np.nan) if floor is None else np.asarray(floor, dtype=float)
     with np.errstate(all="ignore"):
@@ -150,8 +209,8 @@ def diverged(samples: sampling.Samples, cost: np.ndarray, prediction_error: np.n
             accepted_cost + (config.max_cost_ratio - 1.0) * np.maximum(np.abs(accepted_cost), 1.0))
         error_limit = config.max_prediction_error_ratio * accepted_prediction_error
     for m in range(M):
-        if not finite[m] or not np.isfinite(cost[m]):
-            reasons[m] = "non-finite states or actions"
+        if reasons[m]:
+            pass
         elif clipped[m] > config.max_clipped_share:
             reasons[m] = f"commands outside the actuator range on {clipped[m]:.0%} of the steps"
         elif np.isfinite(cost_limit[m]) and cost[m] > cost_limit[m]:
@@ -239,6 +298,8 @@ class GPSConfig:
                 f"must be >= 0, got {self.eval_noisy_rollouts}")
         require(not self.sample_on_policy or self.algorithm != "traj_opt", "sample_on_policy",
                 "needs a network policy (algorithm mdgps or mdgps_idg)")
+        require(all(g > 0 for g in self.init_gains), "init_gains", f"must be > 0, got {self.init_gains}")
+        require(self.noise.scale >= 0, "noise.scale", f"must be >= 0, got {self.noise.scale}")
         lo, hi = self.step.min_step_mult, self.step.max_step_mult
         require(lo <= self.init_step_mult <= hi, "init_step_mult",
                 f"must lie in [step.min_step_mult, step.max_step_mult] = [{lo}, {hi}]")
@@ -346,6 +407,16 @@ def substitute_adversary(dyn: LinearGaussianDynamics, Cm: np.ndarray, cv: np.nda
     return dyn_xu, Cm_xu, cv_xu, cc_xu
 
 
+def _missing_dynamics(X_all: np.ndarray, W: np.ndarray) -> LinearGaussianDynamics:
+    """NaN dynamics of the shapes a fit on X_all [N, T + 1, dX], W [N, T, dW] gives: the stand-in
+    of a condition that has none yet (it fails every step until it has)."""
+    T, dX, dW = W.shape[1], X_all.shape[-1], W.shape[-1]
+    nan = np.nan
+    return LinearGaussianDynamics(Fm=np.full((T, dX, dX + dW), nan), fv=np.full((T, dX), nan),
+                                  dyn_covar=np.full((T, dX, dX), nan), x0mu=np.full(dX, nan),
+                                  x0sigma=np.full((dX, dX), nan))
+
+
 def _stack_dynamics(dyns: Sequence[LinearGaussianDynamics]) -> LinearGaussianDynamics:
     return LinearGaussianDynamics(
         Fm=np.stack([d.Fm for d in dyns]), fv=np.stack([d.fv for d in dyns]),
@@ -377,6 +448,12 @@ class LocalControllers:
 
     Holds the controllers, their learned dynamics models, eta and step_mult, and performs the
     dynamics fit, the step-size rule and the KL-constrained C-step for all conditions at once.
+
+    Faults are per condition (docs/gps.md, "Faults"): where a condition's samples are not
+    finite, its dynamics fit or its C-step raises (`_FAULTS`) or gives non-finite results, that
+    condition keeps its previous controller (the one before this iteration's C-step), its model
+    and eta stay as they were, the step rule skips it next iteration, and `failed` / `failure`
+    record it (with a RuntimeWarning); the other conditions go on as if nothing happened.
     """
 
     def __init__(self, controllers: LinearGaussianPolicy, dynamics: DynamicsConfig,
@@ -392,9 +469,22 @@ class LocalControllers:
         self.dynamics: LinearGaussianDynamics | None = None
         self.previous: _Previous | None = None
         self.failed = np.zeros(M, dtype=bool)
+        """Conditions that kept their previous controller this iteration (a failure)."""
+        self.failure = [""] * M
+        """Why, per condition ("" if it did not fail)."""
+        self.fitted = np.zeros(M, dtype=bool)
+        """Conditions with fitted dynamics to step on (a successful fit at some iteration)."""
         self.hold = np.zeros(M, dtype=bool)
         """Conditions whose step rule skips the next iteration (a rejected step: the previous
         iteration's prediction is not about the controllers that were sampled)."""
+
+    def fail(self, m: int, reason: str) -> None:
+        """Condition m keeps its previous controller this iteration, for `reason` (warned)."""
+        if not self.failed[m]:
+            warnings.warn(f"condition {m}: {reason}; it keeps its previous controller this iteration",
+                          RuntimeWarning, stacklevel=3)
+            self.failure[m] = reason
+        self.failed[m] = True
 
     @property
     def M(self) -> int:
@@ -419,15 +509,26 @@ class LocalControllers:
         """Fit each condition's dynamics on its samples; returns the diagnostics to log.
 
         ``keep`` [M] bool marks conditions whose samples are not used (a rejected step): their
-        model, buffer and fitted dynamics stay as they were.
+        model, buffer and fitted dynamics stay as they were. Starts a new iteration's record of
+        failures: a condition whose samples are not finite, whose fit raises (`_FAULTS`) or gives
+        non-finite dynamics, or that is kept without ever having been fitted, fails (`fail`);
+        its model is left (or restored) as it was and its previous dynamics stand (NaN if none).
         """
         keep = np.zeros(self.M, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+        self.failed = np.zeros(self.M, dtype=bool)  # a new iteration
+        self.failure = [""] * self.M
         errors = self.prediction_errors(X_all, W)  # last iteration's model on these new samples
         pre_error = float(np.mean(errors[~keep])) if np.any(~keep) else np.nan
-        dyns = [self.dynamics_of(m) if keep[m] else model.update(X_all[m], W[m])
-                for m, model in enumerate(self.models)]
+        dyns = []
+        for m in range(self.M):
+            dyn = None if keep[m] else self._fit_one(m, X_all[m], W[m])
+            if dyn is None:
+                if keep[m] and not self.fitted[m]:
+                    self.fail(m, "no accepted samples to fit its dynamics on yet")
+                dyn = self.dynamics_of(m) if self.dynamics is not None else _missing_dynamics(X_all[m], W[m])
+            dyns.append(dyn)
         self.dynamics = _stack_dynamics(dyns)
-        diags = [model.diagnostics() for model in self.models]
+        diags = [model.diagnostics() for model in self.models if model.dynamics is not None]
         mix = [d.mixture for d in diags if d.mixture is not None]
         out = {"dynamics/prediction_error": pre_error}
         if mix:
@@ -435,6 +536,28 @@ class LocalControllers:
             out["dynamics/em_iterations"] = float(np.mean([d.em_iterations for d in mix]))
             out["dynamics/log_likelihood"] = float(np.mean([d.log_likelihood for d in mix]))
         return out
+
+    def _fit_one(self, m: int, X_all: np.ndarray, W: np.ndarray) -> LinearGaussianDynamics | None:
+        """Condition m's model updated on its samples; None (model untouched, failure recorded)
+        where the samples are not finite, the fit raises or its result is not finite."""
+        if not (np.all(np.isfinite(X_all)) and np.all(np.isfinite(W))):
+            self.fail(m, "its samples are not finite (no dynamics fit)")
+            return None
+        model = self.models[m]
+        backup = copy.deepcopy(model)  # the update changes the buffer and mixture in place
+        try:
+            dyn = model.update(X_all, W)
+            bad = [n for n in ("Fm", "fv", "dyn_covar", "x0mu", "x0sigma") if not np.all(np.isfinite(getattr(dyn, n)))]
+            if bad:
+                raise FloatingPointError(f"the fitted {', '.join(bad)} {'is' if len(bad) == 1 else 'are'} not finite")
+        except _FAULTS as err:
+            if _fatal(err):
+                raise
+            self.models[m] = backup
+            self.fail(m, f"its dynamics fit failed ({_describe(err)})")
+            return None
+        self.fitted[m] = True
+        return dyn
 
     def dynamics_of(self, m: int) -> LinearGaussianDynamics:
         d = self.dynamics
@@ -454,13 +577,16 @@ class LocalControllers:
         out: dict[str, np.ndarray] = {}
         if self.previous is not None and self.previous.stepped is not None:
             p = self.previous
-            predicted, actual = step_improvements(p, reference, dynamics, Cm, cv, cc)
-            out = {"predicted": predicted, "actual": actual}
-            use = ~self.hold
-            if self.step.rule == "mean" and np.any(use):
-                predicted = np.full(self.M, np.mean(predicted[use]))
-                actual = np.full(self.M, np.mean(actual[use]))
-            new = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
+            with np.errstate(all="ignore"):  # (NaN where a condition failed)
+                predicted, actual = step_improvements(p, reference, dynamics, Cm, cv, cc)
+                out = {"predicted": predicted, "actual": actual}
+                # left out: conditions held (a rejected or failed step last iteration) or that
+                # failed this iteration (their dynamics are stale or missing)
+                use = ~self.hold & ~self.failed & np.isfinite(predicted) & np.isfinite(actual)
+                if self.step.rule == "mean" and np.any(use):
+                    predicted = np.full(self.M, np.mean(predicted[use]))
+                    actual = np.full(self.M, np.mean(actual[use]))
+                new = cstep_lib.new_step_mult(self.step_mult, predicted, actual, self.step)
             self.step_mult = np.where(use, new, self.step_mult)
         self.hold = np.zeros(self.M, dtype=bool)
         self.previous = _Previous(reference, dynamics, Cm, cv, cc)
@@ -479,21 +605,52 @@ class LocalControllers:
     def c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray) -> cstep_lib.CStepResult:
         """KL-constrained LQR on the fitted dynamics for every condition; updates the controllers.
 
-        A condition whose C-step fails (Q_uu not positive definite up to max_eta: usually badly
-        conditioned or unstable fitted dynamics) keeps the reference controller for this
-        iteration (a step of KL 0), with a warning; `self.failed` marks those conditions.
+        All conditions are solved at once. Where that raises (`_FAULTS`: Q_uu not positive
+        definite up to max_eta, non-finite dynamics or cost, a LinAlgError) or gives a
+        non-finite controller, or a condition already failed this iteration (its samples or
+        its dynamics fit), the conditions are solved one by one and each failing one keeps its
+        previous controller and eta (kl NaN), with a warning; `failed` / `failure` mark them
+        and the step rule skips them next iteration.
         """
         T = reference.T
         eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, T)
-        try:
-            res = cstep_lib.kl_constrained_step(self.dynamics, Cm, cv, reference, eps, self.eta,
-                                                self.cstep_config)
-            self.failed = np.zeros(self.M, dtype=bool)
-        except cstep_lib.NonPositiveDefiniteError:
+        res = None
+        if not self.failed.any():
+            try:
+                res = cstep_lib.kl_constrained_step(self.dynamics, Cm, cv, reference, eps, self.eta,
+                                                    self.cstep_config)
+            except _FAULTS as err:
+                if _fatal(err):
+                    raise
+            if res is not None and not np.all(_finite_controllers(res.policy)):
+                res = None
+        if res is None:
             res = self._c_step_per_condition(reference, Cm, cv, eps)
         self._stepped(res.policy)
         self.eta = np.asarray(res.eta, dtype=float)
+        self.hold = self.hold | self.failed
         return res
+
+    def _solve_each(self, solve: Callable[[int], Any]) -> list:
+        """solve(m) for every condition that has not failed; None where it fails (recorded)."""
+        results: list = []
+        for m in range(self.M):
+            out = None
+            if not self.failed[m]:
+                try:
+                    out = solve(m)
+                    if not _finite_controllers(out.policy):
+                        raise FloatingPointError("the new controller is not finite")
+                except cstep_lib.NonPositiveDefiniteError as err:
+                    self.fail(m, f"Q_uu is not positive definite even at eta = {err.eta:.3g} (max_eta)")
+                    out = None
+                except _FAULTS as err:
+                    if _fatal(err):
+                        raise
+                    self.fail(m, f"its C-step failed ({_describe(err)})")
+                    out = None
+            results.append(out)
+        return results
 
     def _stepped(self, policy: LinearGaussianPolicy) -> None:
         """The C-step's new controllers, remembered for the next step-size rule."""
@@ -502,30 +659,19 @@ class LocalControllers:
             self.previous.stepped = policy
 
     def _c_step_per_condition(self, reference, Cm, cv, eps) -> cstep_lib.CStepResult:
-        import warnings
-
-        results, failed = [], np.zeros(self.M, dtype=bool)
-        for m in range(self.M):
-            try:
-                results.append(cstep_lib.kl_constrained_step(
-                    self.dynamics_of(m), Cm[m], cv[m], reference[m], eps[m], self.eta[m], self.cstep_config))
-            except cstep_lib.NonPositiveDefiniteError as err:
-                warnings.warn(f"condition {m}: Q_uu is not positive definite even at eta = {err.eta:.3g}"
-                              " (max_eta); it keeps its reference controller this iteration",
-                              RuntimeWarning, stacklevel=3)
-                failed[m] = True
-                results.append(None)
-        self.failed = failed
+        results = self._solve_each(lambda m: cstep_lib.kl_constrained_step(
+            self.dynamics_of(m), Cm[m], cv[m], reference[m], eps[m], self.eta[m], self.cstep_config))
         T, dXU = Cm.shape[1], Cm.shape[-1]
 
         def pick(name, m, fallback):
             return getattr(results[m], name) if results[m] is not None else fallback
 
-        policies = [results[m].policy if results[m] is not None else reference[m] for m in range(self.M)]
+        previous = self.controllers
+        policies = [results[m].policy if results[m] is not None else previous[m] for m in range(self.M)]
         return cstep_lib.CStepResult(
             policy=LinearGaussianPolicy.stack(policies),
-            eta=np.array([pick("eta", m, self.cstep_config.max_eta) for m in range(self.M)], dtype=float),
-            kl=np.array([pick("kl", m, 0.0) for m in range(self.M)], dtype=float),
+            eta=np.array([pick("eta", m, self.eta[m]) for m in range(self.M)], dtype=float),
+            kl=np.array([pick("kl", m, np.nan) for m in range(self.M)], dtype=float),
             epsilon=np.asarray(eps, dtype=float),
             iterations=np.array([pick("iterations", m, 0) for m in range(self.M)]),
             converged=np.array([pick("converged", m, False) for m in range(self.M)]),
@@ -535,13 +681,66 @@ class LocalControllers:
         )
 
     def game_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray,
-                  config: GameCStepConfig) -> GameCStepResult:
-        """The KL-constrained game on the dynamics over [x, u, v]; updates the u controllers."""
+                  config: GameCStepConfig, adversary: LinearGaussianPolicy | None = None) -> GameCStepResult:
+        """The KL-constrained game on the dynamics over [x, u, v]; updates the u controllers.
+
+        Faults as in `c_step`: a failing condition keeps its previous u controller and eta and
+        gets back `adversary` [M] (the one its samples were drawn with; None: a zero adversary
+        of covariance adversary_covar I), with `bounded` False and kl NaN.
+        """
         eps = cstep_lib.kl_epsilon(self.kl_step, self.step_mult, reference.T)
-        res = kl_constrained_game_step(self.dynamics, Cm, cv, reference, eps, self.eta, config)
+        res = None
+        if not self.failed.any():
+            try:
+                res = kl_constrained_game_step(self.dynamics, Cm, cv, reference, eps, self.eta, config)
+            except _FAULTS as err:
+                if _fatal(err):
+                    raise
+            if res is not None and not (np.all(_finite_controllers(res.policy))
+                                        and np.all(_finite_controllers(res.adversary))):
+                res = None
+        if res is None:
+            res = self._game_step_per_condition(reference, Cm, cv, config, eps, adversary)
         self._stepped(res.policy)
         self.eta = np.asarray(res.eta, dtype=float)
+        self.hold = self.hold | self.failed
         return res
+
+    def _game_step_per_condition(self, reference, Cm, cv, config, eps, adversary) -> GameCStepResult:
+        def solve(m):
+            out = kl_constrained_game_step(self.dynamics_of(m), Cm[m], cv[m], reference[m], eps[m],
+                                           self.eta[m], config)
+            if not _finite_controllers(out.adversary):
+                raise FloatingPointError("the new adversary is not finite")
+            return out
+
+        results = self._solve_each(solve)
+        T, dZ = Cm.shape[1], Cm.shape[-1]
+        dX, dU = reference.K.shape[-1], reference.K.shape[-2]
+        dV = dZ - dX - dU
+        if adversary is None:
+            cov = np.broadcast_to(config.adversary_covar * np.eye(dV), (self.M, T, dV, dV))
+            adversary = LinearGaussianPolicy(np.zeros((self.M, T, dV, dX)), np.zeros((self.M, T, dV)), cov)
+
+        def pick(name, m, fallback):
+            return getattr(results[m], name) if results[m] is not None else fallback
+
+        previous = self.controllers
+        M = range(self.M)
+        return GameCStepResult(
+            policy=LinearGaussianPolicy.stack([pick("policy", m, previous[m]) for m in M]),
+            adversary=LinearGaussianPolicy.stack([pick("adversary", m, adversary[m]) for m in M]),
+            eta=np.array([pick("eta", m, self.eta[m]) for m in M], dtype=float),
+            kl=np.array([pick("kl", m, np.nan) for m in M], dtype=float),
+            epsilon=np.asarray(eps, dtype=float),
+            iterations=np.array([pick("iterations", m, 0) for m in M]),
+            converged=np.array([pick("converged", m, False) for m in M]),
+            inactive=np.array([pick("inactive", m, False) for m in M]),
+            bounded=np.array([pick("bounded", m, False) for m in M]),
+            unbounded_eta=np.array([pick("unbounded_eta", m, np.nan) for m in M], dtype=float),
+            mu=np.stack([pick("mu", m, np.full((T, dZ), np.nan)) for m in M]),
+            sigma=np.stack([pick("sigma", m, np.full((T, dZ, dZ), np.nan)) for m in M]),
+        )
 
     # ---------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict:
@@ -554,7 +753,7 @@ class LocalControllers:
         return {
             "controllers": _policy_state(self.controllers),
             "models": [_model_state(m) for m in self.models],
-            "eta": self.eta, "step_mult": self.step_mult, "hold": self.hold,
+            "eta": self.eta, "step_mult": self.step_mult, "hold": self.hold, "fitted": self.fitted,
             "dynamics": None if self.dynamics is None else _dynamics_state(self.dynamics),
             "previous": prev,
         }
@@ -566,6 +765,8 @@ class LocalControllers:
         self.eta, self.step_mult = state["eta"], state["step_mult"]
         self.hold = state.get("hold", np.zeros(self.M, dtype=bool))
         self.dynamics = None if state["dynamics"] is None else LinearGaussianDynamics(**state["dynamics"])
+        # (checkpoints from before the per-condition faults: every condition with dynamics)
+        self.fitted = np.asarray(state.get("fitted", np.full(self.M, self.dynamics is not None)), dtype=bool)
         p = state["previous"]
         self.previous = None if p is None else _Previous(
             _policy_from(p["reference"]), LinearGaussianDynamics(**p["dynamics"]), p["Cm"], p["cv"], p["cc"],
@@ -590,12 +791,21 @@ def step_improvements(previous: _Previous, reference: LinearGaussianPolicy,
     return cstep_lib.step_improvements(prev_laplace, prev_predicted, cur_laplace)
 
 
+def _finite_controllers(p: LinearGaussianPolicy) -> np.ndarray:
+    """[...] whether each controller's K, k and covariance are finite (over its T steps)."""
+    lead = p.k.ndim - 2  # K [..., T, dU, dX], k [..., T, dU]
+    K = np.isfinite(p.K).reshape(p.K.shape[:lead] + (-1,)).all(-1)
+    k = np.isfinite(p.k).reshape(p.k.shape[:lead] + (-1,)).all(-1)
+    S = np.isfinite(p.pol_covar).reshape(p.pol_covar.shape[:lead] + (-1,)).all(-1)
+    return K & k & S
+
+
 def _select(mask: np.ndarray, a: LinearGaussianPolicy, b: LinearGaussianPolicy) -> LinearGaussianPolicy:
     """Per condition m: a[m] where mask[m], else b[m]."""
     return LinearGaussianPolicy.stack([a[m] if mask[m] else b[m] for m in range(len(mask))])
 
 
-_SAMPLE_FIELDS = ("X", "U", "V", "X_final", "noise", "v_noise", "clipped")
+_SAMPLE_FIELDS = ("X", "U", "V", "X_final", "noise", "v_noise", "clipped", "diverged")
 
 
 def _accepted_state(acc: dict) -> dict:
@@ -674,6 +884,13 @@ def _set_rng_state(rng: np.random.Generator, state: dict) -> None:
 # --------------------------------------------------------------------------------------------
 # The GPS loop
 # --------------------------------------------------------------------------------------------
+
+
+def _mean_finite(values: np.ndarray) -> float:
+    """The mean of the finite entries (NaN if none)."""
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
 
 
 def _mean_metric(values: np.ndarray) -> float:
@@ -797,20 +1014,50 @@ class GPS:
             X = np.concatenate(past + [X], axis=1)
         if self.config.sstep_policy_states and self.policy_states is not None:
             X = np.concatenate([X, self.policy_states], axis=1)
-        mu, prc = self._targets(X)
-        seed = int(self.rng.integers(2**31))
-        res = self.policy.fit(self.observation(X), mu, prc, seed=seed, config=cfg)
+        with np.errstate(invalid="ignore"):
+            mu, prc = self._targets(X)
+            seed = int(self.rng.integers(2**31))
+            obs = self.observation(X)
+        good = np.isfinite(X).all(axis=(-2, -1))  # [M, N'] rollouts to learn from
+        if not good.all():  # a condition without accepted samples yet: its rollouts are NaN
+            if not good.any():
+                return {"losses/policy": float("nan"), "losses/policy_initial": float("nan")}
+            obs, mu, prc = obs[good], mu[good], prc[good]
+        res = self.policy.fit(obs, mu, prc, seed=seed, config=cfg)
         first = float(res.losses[0]) if res.losses.size else float("nan")
         return {"losses/policy": res.final_loss, "losses/policy_initial": first}
 
     def _linearise_policy(self, X: np.ndarray) -> LinearGaussianPolicy:
-        """Fit the policy prior on the buffer and linearise the policy at the samples."""
-        obs = self.observation(X)
+        """Fit the policy prior on the buffer and linearise the policy at the samples.
+
+        A condition that already failed this iteration is left out (its C-step does not run);
+        one whose linearisation raises or is not finite fails (its prior is restored). Either
+        stands in with its current local controller."""
+        with np.errstate(invalid="ignore"):
+            obs = self.observation(X)
         lins = []
         for m, prior in enumerate(self.policy_priors):
-            prior.update(X[m], lambda o: self.policy.prob(o)[0], obs=obs[m])
-            pol_mu, pol_sig = self.policy.prob(obs[m])
-            lins.append(prior.fit(X[m], pol_mu, pol_sig))
+            lin = None
+            if not self.local.failed[m]:
+                backup = copy.deepcopy(prior)  # the update changes its buffer and mixture in place
+                try:
+                    prior.update(X[m], lambda o: self.policy.prob(o)[0], obs=obs[m])
+                    pol_mu, pol_sig = self.policy.prob(obs[m])
+                    lin = prior.fit(X[m], pol_mu, pol_sig)
+                    if not all(np.all(np.isfinite(a)) for a in (lin.pol_K, lin.pol_k, lin.pol_S)):
+                        raise FloatingPointError("the linearised policy is not finite")
+                except _FAULTS as err:
+                    if _fatal(err):
+                        raise
+                    self.policy_priors[m] = backup
+                    self.local.fail(m, f"its policy linearisation failed ({_describe(err)})")
+                    lin = None
+            lins.append(lin)
+        if any(l is None for l in lins):
+            c = self.local.controllers
+            parts = [(l.pol_K, l.pol_k, l.pol_S) if l is not None else (c.K[m], c.k[m], c.pol_covar[m])
+                     for m, l in enumerate(lins)]
+            return LinearGaussianPolicy(*(np.stack([p[i] for p in parts]) for i in range(3)))
         return LinearGaussianPolicy(np.stack([l.pol_K for l in lins]), np.stack([l.pol_k for l in lins]),
                                     np.stack([l.pol_S for l in lins]))
 
@@ -858,24 +1105,36 @@ class GPS:
                sampled_from: LinearGaussianPolicy) -> tuple[sampling.Samples, np.ndarray, list[str]]:
         """Check the new samples against the last accepted ones; returns the samples to learn
         from (the last accepted ones in place of the rejected conditions'), the rejected mask
-        and the reasons. Remembers the accepted samples and controllers for the next check."""
-        errors = self.local.prediction_errors(samples.X_all, W)
-        rejected, reasons = np.zeros(self.M, dtype=bool), [""] * self.M
+        and the reasons. Remembers the accepted samples and controllers for the next check.
+
+        Samples that cannot be learnt from (a diverged simulation, non-finite values:
+        `sample_faults`) are rejected on every iteration, the first included and with the guard
+        off. A condition rejected before it ever had accepted samples keeps NaN samples: it
+        learns nothing this iteration (its dynamics fit fails) and samples again next time."""
+        with np.errstate(all="ignore"):
+            errors = self.local.prediction_errors(samples.X_all, W)
         acc = self.accepted
         if acc is not None and self.config.guard.enabled:
             rejected, reasons = diverged(samples, cost, errors, acc["cost"], acc["prediction_error"],
                                          self.config.guard, self.cost_floor)
+        else:
+            reasons = sample_faults(samples, cost)
+            rejected = np.array([bool(r) for r in reasons])
         if rejected.any():
-            import warnings
-
             for m in np.flatnonzero(rejected):
+                fallback = acc is not None and bool(np.all(np.isfinite(acc["samples"].X[m])))
+                then = ("its previous controller is restored" if fallback else
+                        "it has no accepted samples to fall back on yet and learns nothing this iteration")
                 warnings.warn(f"iteration {self.iteration_index}, condition {m}: step rejected "
-                              f"({reasons[m]}); its previous controller is restored", RuntimeWarning,
-                              stacklevel=3)
-            samples = _merge_samples(rejected, acc["samples"], samples)
-            cost = np.where(rejected, acc["cost"], cost)
-            errors = np.where(rejected, acc["prediction_error"], errors)
-            sampled_from = _select(rejected, acc["controllers"], sampled_from)
+                              f"({reasons[m]}); {then}", RuntimeWarning, stacklevel=3)
+            if acc is not None:
+                samples = _merge_samples(rejected, acc["samples"], samples)
+                cost = np.where(rejected, acc["cost"], cost)
+                errors = np.where(rejected, acc["prediction_error"], errors)
+                sampled_from = _select(rejected, acc["controllers"], sampled_from)
+            else:
+                cost = np.where(rejected, np.nan, cost)
+                errors = np.where(rejected, np.nan, errors)
         adversary = self.adversary
         if adversary is not None and acc is not None and rejected.any():
             adversary = _select(rejected, acc["adversary"], adversary)
@@ -909,13 +1168,16 @@ class GPS:
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
 
         logs = self.local.fit_dynamics(samples.X_all, W, keep=rejected)
+        if not self.local.fitted.any():  # no condition has anything to go on from
+            raise NoConditionLeftError(itr, [reasons[m] or self.local.failure[m] for m in range(self.M)])
         times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
 
         if self.game:
             self.penalty = dataclasses.replace(self.penalty, gamma=self.game_gamma(itr))
-        run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
-        quad = expand_cost(run, fin, samples.X_all, W)
-        Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
+        with np.errstate(invalid="ignore", over="ignore"):  # (NaN where a condition has no samples)
+            run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
+            quad = expand_cost(run, fin, samples.X_all, W)
+            Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
         sample_cost = raw_cost  # of this iteration's own rollouts, rejected or not
 
         sstep_logs: dict[str, float] = {}
@@ -931,11 +1193,12 @@ class GPS:
 
         tic = time.perf_counter()
         if self.game:  # the step-size rule on the closed loop with this iteration's adversary
-            dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
-                                                               self.adversary, self.dU)
+            with np.errstate(invalid="ignore", over="ignore"):
+                dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
+                                                                   self.adversary, self.dU)
             improvement = self.local.adjust_step(reference, Cm_xu, cv_xu, cc_xu, dynamics=dyn_xu)
             step_mult = self.local.step_mult.copy()
-            res = self.local.game_step(reference, Cm, cv, self.game_cstep)
+            res = self.local.game_step(reference, Cm, cv, self.game_cstep, adversary=self.adversary)
             self.adversary = res.adversary
         else:
             improvement = self.local.adjust_step(reference, Cm, cv, cc)
@@ -961,12 +1224,13 @@ class GPS:
         record = {
             "iteration": itr,
             "cost_per_condition": sample_cost,
-            "cost_mean": float(sample_cost.mean()),
+            "cost_mean": float(sample_cost.mean()) if np.all(np.isfinite(sample_cost)) else _mean_finite(sample_cost),
             "kl": np.asarray(res.kl), "epsilon": np.asarray(res.epsilon), "eta": np.asarray(res.eta),
             "step_mult": step_mult,
             "dual_iterations": np.asarray(res.iterations),
             "cstep_converged": np.asarray(res.converged),
             "cstep_failed": self.local.failed.copy(),
+            "failure_reason": list(self.local.failure),
             "rejected": rejected,
             "rejected_reason": reasons,
             "clipped_share": clipped_share,
@@ -1118,7 +1382,8 @@ def _merge_samples(mask: np.ndarray, a: sampling.Samples, b: sampling.Samples) -
 
     return sampling.Samples(X=pick(a.X, b.X), U=pick(a.U, b.U), V=pick(a.V, b.V),
                             X_final=pick(a.X_final, b.X_final), noise=pick(a.noise, b.noise),
-                            v_noise=pick(a.v_noise, b.v_noise), clipped=pick(a.clipped, b.clipped))
+                            v_noise=pick(a.v_noise, b.v_noise), clipped=pick(a.clipped, b.clipped),
+                            diverged=pick(a.diverged, b.diverged))
 
 
 def _metrics(envs: Sequence[Any], samples: sampling.Samples) -> dict[str, np.ndarray]:
@@ -1173,6 +1438,9 @@ class AdversaryConfig(DisturbanceConfig):
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
         require(self.num_samples >= 2, "num_samples", f"must be >= 2, got {self.num_samples}")
         require(self.kl_step > 0, "kl_step", f"must be > 0, got {self.kl_step}")
+        require(all(s > 0 for s in self.disturbance_scale), "disturbance_scale",
+                f"must be > 0, got {self.disturbance_scale}")
+        require(self.noise.scale >= 0, "noise.scale", f"must be >= 0, got {self.noise.scale}")
 
 
 def bounded(controller: LinearGaussianPolicy, bound: np.ndarray | None) -> Any:
@@ -1282,9 +1550,12 @@ class Adversary:
         with threadpool_limits(limits=1, user_api="blas"):
             sampled_from = self.local.controllers
             samples = self._rollouts(noiseless=False)
-            self.local.fit_dynamics(samples.X_all, samples.V)
-            q = self._quadratic(samples)
-            Cm, cv, cc = fold_final_cost(q, self.local.dynamics)
+            self.local.fit_dynamics(samples.X_all, samples.V)  # (faults per condition)
+            if not self.local.fitted.any():
+                raise NoConditionLeftError(len(self.history), self.local.failure)
+            with np.errstate(invalid="ignore", over="ignore"):  # (NaN where a sample diverged)
+                q = self._quadratic(samples)
+                Cm, cv, cc = fold_final_cost(q, self.local.dynamics)
             self.local.adjust_step(sampled_from, Cm, cv, cc)
             res = self.local.c_step(sampled_from, Cm, cv)
             cost = total_costs(self.cost_fns, samples)
@@ -1294,6 +1565,7 @@ class Adversary:
                 "sample_policy_cost": cost.mean(1), "sample_effort": effort.mean(1),
                 "kl": np.asarray(res.kl), "eta": np.asarray(res.eta),
                 "cstep_failed": self.local.failed.copy(),
+                "failure_reason": list(self.local.failure),
             }
         self.history.append(_jsonable(record))
         return record

@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import collections
 import dataclasses
+import math
 
 import dm_env
 import mujoco
@@ -171,6 +172,7 @@ class GpsEnvironment(control.Environment):
         self._fd_eps = float(fd_eps)
         self._fd_centered = bool(fd_centered)
         self._scratch = mujoco.MjData(model)
+        self._scratch_warnings = self._scratch.warning.number  # a view of MuJoCo's counters
         self._ctrl = np.zeros(model.nu)
         physics.data.ctrl[:] = 0.0
         mujoco.mj_forward(model, physics.data.ptr)
@@ -270,6 +272,7 @@ class GpsEnvironment(control.Environment):
         data = self._scratch
         nq = self._physics.model.nq
         data.time = 0.0
+        self._scratch_warnings[:] = 0
         data.qpos[:] = p[:nq]
         data.qvel[:] = p[nq:]
         return data
@@ -319,6 +322,11 @@ class GpsEnvironment(control.Environment):
 
         Returns:
             [..., dX] next states.
+
+        Raises:
+            dm_control.rl.control.PhysicsError: as `step`, where the simulation diverged
+            (MuJoCo raised a warning, e.g. mjWARN_BADQACC, and reset its data) or left a
+            non-finite state; also for a non-finite x or u.
         """
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
@@ -337,7 +345,20 @@ class GpsEnvironment(control.Environment):
         data = self._load(self._physics_part(x))
         data.ctrl[:] = self._control(u, v)
         self._physics.advance(data, self._n_sub)
+        self._check_scratch()
         return self._task.gps_state(self._physics, data)
+
+    def _check_scratch(self) -> None:
+        """Raise `PhysicsError`, as `step` does, if MuJoCo raised a warning while stepping the
+        scratch data (a diverged simulation, which MuJoCo resets to the model's rest state) or
+        left a non-finite state."""
+        data = self._scratch
+        if self._scratch_warnings.any():
+            names = [name for name, n in zip(mujoco.mjtWarning.__members__, self._scratch_warnings) if n]
+            raise control.PhysicsError(f'Physics state is invalid. Warning(s) raised: {", ".join(names)}')
+        # (MuJoCo checks the state before each step, not after the last: inf or NaN norms)
+        if not math.isfinite(mujoco.mju_norm(data.qpos) + mujoco.mju_norm(data.qvel)):
+            raise control.PhysicsError('Physics state is invalid: non-finite qpos or qvel')
 
     # ---------------------------------------------------------------- derivatives
     def linearize(self, xs: np.ndarray, us: np.ndarray,
@@ -376,9 +397,11 @@ class GpsEnvironment(control.Environment):
         x_next = np.empty(lead + (dX,))
         for idx in np.ndindex(*lead):
             p = xs[idx][:dP]
+            self._scratch_warnings[:] = 0
             jac = derivatives.step_jacobians(
                 model, self._scratch, p, self._control(us[idx], vs[idx]), self._n_sub,
                 eps=self._fd_eps, centered=self._fd_centered, feedback=feedback)
+            self._check_scratch()
             fx[idx] = jac.A
             fu[idx] = jac.B[:, :dU]
             fv[idx] = jac.B[:, dU:dU + dV]

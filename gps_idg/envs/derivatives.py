@@ -36,7 +36,10 @@ class SubstepFeedback(Protocol):
     """Controls that are a function of the physics state, set before every physics substep.
 
     `indices` [nf] are the actuator indices written by `apply`; `jacobian` returns
-    d ctrl[indices] / d p [nf, dP] at the state in `data`.
+    d ctrl[indices] / d p [nf, dP] at the state in `data`. A feedback may also define
+    `substeps(model, data) -> int`: the physics step from the state in `data` is then
+    integrated as that many steps of timestep / n, the controls held (`advance`; the peg arm's
+    RK4 steps of fast motion). `chained_transition_fd` does not support n > 1.
     """
 
     indices: np.ndarray
@@ -65,13 +68,24 @@ class StepJacobians:
 
 def advance(model: mujoco.MjModel, data: mujoco.MjData, nstep: int,
             feedback: SubstepFeedback | None = None) -> None:
-    """Steps `data` by `nstep` physics steps with its ctrl held, applying `feedback` per substep."""
+    """Steps `data` by `nstep` physics steps with its ctrl held, applying `feedback` per substep
+    (and integrating a substep as `feedback.substeps` shorter steps where it asks for more)."""
     if feedback is None:
         mujoco.mj_step(model, data, nstep)
         return
+    substeps = getattr(feedback, 'substeps', None)
     for _ in range(nstep):
         feedback.apply(model, data)
-        mujoco.mj_step(model, data)
+        n = 1 if substeps is None else int(substeps(model, data))
+        if n <= 1:
+            mujoco.mj_step(model, data)
+            continue
+        timestep = model.opt.timestep
+        model.opt.timestep = timestep / n
+        try:
+            mujoco.mj_step(model, data, n)
+        finally:
+            model.opt.timestep = timestep
 
 
 def _check_model(model: mujoco.MjModel) -> None:
@@ -161,9 +175,12 @@ def chained_transition_fd(model: mujoco.MjModel, data: mujoco.MjData, p: np.ndar
     b_sub = np.zeros((dP, nu))
     a_tot = np.eye(dP)
     b_tot = np.zeros((dP, nu))
+    substeps = getattr(feedback, 'substeps', None)
     for _ in range(nstep):
         if feedback is not None:
             feedback.apply(model, data)
+        if substeps is not None and substeps(model, data) > 1:
+            raise ValueError('chained_transition_fd does not support subdivided substeps; use control_step_fd')
         mujoco.mjd_transitionFD(model, data, eps, centered, a_sub, b_sub, None, None)
         if feedback is not None:
             a_eff = a_sub + b_sub[:, feedback.indices] @ feedback.jacobian(model, data)

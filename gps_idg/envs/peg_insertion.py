@@ -53,6 +53,40 @@ JOINT_VELOCITIES = slice(7, 14)
 EE_POINTS = slice(14, 20)
 EE_VELOCITIES = slice(20, 26)
 _STATE_DIM = 26
+MAX_TURN_PER_STEP = 1.5  # (rad) the most any joint turns in one RK4 step (at the step's start)
+
+
+class FastMotionSubsteps:
+    """Substep feedback that sets no control: it subdivides the RK4 step of fast motion.
+
+    A physics step of 0.01 s is integrated as n = ceil(max_j |qdot_j| dt / MAX_TURN_PER_STEP)
+    RK4 steps of dt / n (the control held), so that no joint turns more than 1.5 rad in one RK4
+    step; n = 1, MuJoCo's own step unchanged to the last bit, while every joint is below
+    150 rad/s. A torque held at the end of the range spins the unlimited roll joints up towards
+    tau / damping = 1000 rad/s, and a single 0.01 s RK4 step of a spin of several radians
+    diverges (docs/envs.md). The model (its torques, damping, limits) is unchanged.
+    """
+
+    indices = np.zeros(0, dtype=int)
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model = model
+        self.max_turn = MAX_TURN_PER_STEP
+        self._speed = self.max_turn / model.opt.timestep  # (rad/s) below it: one step
+
+    def apply(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Sets no control."""
+
+    def jacobian(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        return np.zeros((0, model.nq + model.nv))
+
+    def substeps(self, model: mujoco.MjModel, data: mujoco.MjData) -> int:
+        """RK4 steps for the next physics step of `data`: 1 below 150 rad/s on every joint."""
+        qvel = data.qvel
+        if mujoco.mju_norm(qvel) <= self._speed:  # (the 2-norm bounds every |qdot_j|; cheap)
+            return 1
+        turn = float(np.max(np.abs(qvel))) * model.opt.timestep
+        return max(1, int(np.ceil(turn / self.max_turn))) if np.isfinite(turn) else 1
 
 
 def make_model(base_offset=(0.0, 0.0)) -> str:
@@ -66,7 +100,16 @@ def make_model(base_offset=(0.0, 0.0)) -> str:
 
 
 class Physics(base.GpsPhysics):
-    """Arm physics with end-effector measurements on any MjData of the model."""
+    """Arm physics with end-effector measurements on any MjData of the model; fast motion is
+    integrated in shorter RK4 steps (`FastMotionSubsteps`)."""
+
+    @property
+    def substep_feedback(self) -> FastMotionSubsteps:
+        substeps = getattr(self, '_substeps', None)
+        if substeps is None or substeps.model is not self.model.ptr:
+            substeps = FastMotionSubsteps(self.model.ptr)
+            self._substeps = substeps
+        return substeps
 
     def site_ids(self) -> np.ndarray:
         """[2] MuJoCo ids of the peg bottom and top sites."""

@@ -87,8 +87,10 @@ def _serve(conn: Any, parent: int, fn: Callable[[Any], Any]) -> None:
             item = pickle.loads(conn.recv_bytes())
         except (EOFError, OSError):
             return
-        if item is None:
-            return
+        if item is None:  # stop: skip the interpreter's teardown (torch's takes a while)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
         index, payload = item
         try:
             outcome = Outcome("ok", fn(payload))
@@ -157,11 +159,12 @@ class Pool:
         for w in self._busy:
             w.kill()
         self._busy.clear()
-        for w in self._idle:
+        for w in self._idle:  # all at once: each worker's exit overlaps the others'
             try:
                 w.send(None)
             except OSError:
                 pass
+        for w in self._idle:
             w.proc.join(timeout=10)
             w.kill()
         self._idle = []

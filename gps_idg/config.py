@@ -37,6 +37,8 @@ __all__ = [
     "to_dict",
     "from_dict",
     "to_text_table",
+    "field_docs",
+    "describe",
 ]
 
 
@@ -261,3 +263,51 @@ def to_text_table(config: Any) -> str:
 
     walk(config, "")
     return "\n".join(rows)
+
+
+_DOCS: dict[type, dict[str, str]] = {}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a config dataclass (and of its dataclass bases), read
+    from the class source: the string literal that follows the field's annotated assignment."""
+    if cls in _DOCS:
+        return _DOCS[cls]
+    import inspect
+    import textwrap
+
+    docs: dict[str, str] = {}
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):  # no source (built dynamically, say)
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for stmt, nxt in zip(body, body[1:] + [None]):
+            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[stmt.target.id] = " ".join(nxt.value.value.split())
+    _DOCS[cls] = docs
+    return docs
+
+
+def _type_name(annotation: Any) -> str:
+    if isinstance(annotation, type):
+        return annotation.__name__
+    return str(annotation).replace("typing.", "")
+
+
+def describe(config: Any, prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """Every settable field of a config tree: (dotted path, type, current value, docstring),
+    sections first-level in field order (what `python -m gps_idg.run EXPERIMENT --help` lists)."""
+    rows: list[tuple[str, str, str, str]] = []
+    hints, docs = _field_types(type(config)), field_docs(type(config))
+    for f in dataclasses.fields(config):
+        value, path = getattr(config, f.name), f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            rows.append((path, type(value).__name__, "(section)", docs.get(f.name, "")))
+            rows += describe(value, path + ".")
+        else:
+            rows.append((path, _type_name(hints[f.name]), repr(value), docs.get(f.name, "")))
+    return rows

@@ -3,6 +3,10 @@
     python -m gps_idg.run experiments/peg_mdgps [--logdir DIR] [--seed N] [--set key=value ...]
                                                 [--resume] [--workers N] [--quiet]
 
+`python -m gps_idg.run EXPERIMENT_DIR --help` prints the usage and then every field of the
+experiment's config tree (`config.describe`: dotted path, type, the experiment's value, the
+field's docstring), the paths `--set` takes.
+
 A run directory holds:
 
 - `config.json`: the resolved config (after `--seed` and `--set`), reloaded by `--resume` (which
@@ -313,7 +317,42 @@ def hparams_of(config, keys: list[str]) -> dict:
     return out
 
 
+def field_help(experiment: str, width: int = 100) -> str:
+    """Every field of the experiment's config: dotted path, type, the experiment's value and the
+    field's docstring (what `python -m gps_idg.run EXPERIMENT --help` adds to the usage)."""
+    import textwrap
+
+    from gps_idg.config import describe
+
+    config = load_experiment(experiment)
+    lines = [f"fields of {experiment} (the experiment's values; set any with --set PATH=VALUE):", ""]
+    for path, kind, value, doc in describe(config):
+        lines.append(f"  {path}: {kind} = {value}" if value != "(section)" else f"  {path}: {kind} section")
+        lines += textwrap.wrap(doc, width, initial_indent="      ", subsequent_indent="      ")
+    return "\n".join(lines)
+
+
+def _experiment_in(argv: list[str]) -> str | None:
+    """The EXPERIMENT positional of a command line (None without one)."""
+    scan = argparse.ArgumentParser(add_help=False)
+    scan.add_argument("experiment", nargs="?")
+    for option in ("--logdir", "--seed", "--set", "--workers"):
+        scan.add_argument(option, action="append")
+    known, _ = scan.parse_known_args([a for a in argv if a not in ("-h", "--help")])
+    return known.experiment
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if ("-h" in argv or "--help" in argv) and _experiment_in(argv):
+        try:
+            text = field_help(_experiment_in(argv))
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        print(_parser().format_help())
+        print(text)
+        return 0
     args = _parser().parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports dm_control
     try:

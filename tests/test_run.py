@@ -285,3 +285,26 @@ def test_a_run_where_no_condition_can_go_on_stops_with_one_line(tmp_path, monkey
     assert rc == 1 and len(err) == 1, err
     assert err[0].startswith("error: GPS iteration 0: no condition can go on (condition 0: ")
     assert str(out) in err[0]
+
+
+def test_help_with_an_experiment_lists_every_field_with_its_docstring(capsys):
+    """`python -m gps_idg.run EXPERIMENT --help`: the usage, then every field of the experiment's
+    config tree with its type, the experiment's value and its docstring; every field has one."""
+    from gps_idg.config import describe, load_experiment
+
+    for name in sorted(p.name for p in (ROOT / "experiments").iterdir() if (p / "config.py").is_file()):
+        rows = describe(load_experiment(ROOT / "experiments" / name))
+        undocumented = [path for path, _, _, doc in rows if not doc]
+        assert not undocumented, f"{name}: fields without a docstring: {undocumented}"
+    assert run.main([str(ROOT / "experiments/peg_robust"), "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m gps_idg.run")
+    rows = describe(load_experiment(ROOT / "experiments/peg_robust"))
+    assert len(rows) > 150
+    for path, kind, value, _ in rows:
+        assert f"  {path}: {kind}" in out
+    assert "  gps.game.cstep.u_covariance: str = 'stage'" in out and "inv(Q~_uu)" in out
+    assert "  gps.kl_step: float = " in out
+    assert run.main([str(ROOT / "experiments/nonexistent"), "--help"]) == 2
+    assert capsys.readouterr().err.strip() == "error: experiment: no such experiment directory: " + str(
+        ROOT / "experiments/nonexistent")

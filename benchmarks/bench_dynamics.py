@@ -30,7 +30,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_info
 
-from gps_idg.algorithms.dynamics import (
+from gps_idg.maths.dynamics import (
     DynamicsConfig,
     DynamicsModel,
     GaussianMixturePrior,

@@ -4,7 +4,7 @@
     python benchmarks/bench_trajopt.py --youbot     # also iLQG / iDG iteration counts on the youBot
 
 Our passes run with the default compiled backend (the numba kernels of
-``gps_idg.algorithms.kernels``) and, for reference, the numpy backend. Problems are random
+``gps_idg.maths.kernels``) and, for reference, the numpy backend. Problems are random
 time-varying LQ problems (seeded) at three sizes: the peg (dX = 26, dU = 7,
 T = 100), the youBot (dX = 6, dU = 4, T = 150) and the size crocoddyl was first measured at
 (dX = 14, dU = 7, T = 100); the game adds dV = dU disturbance inputs. Each timing is the best over
@@ -24,8 +24,8 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from gps_idg.algorithms.idg import game_backward
-from gps_idg.algorithms.lqr import lqr_backward
+from gps_idg.maths.idg import game_backward
+from gps_idg.maths.lqr import lqr_backward
 
 SIZES = {  # name: (dX, dU, T)
     "peg": (26, 7, 100),
@@ -185,8 +185,8 @@ def bench_backward(calls: int, repeats: int) -> None:
 def bench_youbot(gammas: tuple[float, ...]) -> None:
     """iLQG / iDG iteration counts on the youBot task (costs of costs.youbot_cost)."""
     from gps_idg import envs
-    from gps_idg.algorithms.costs import youbot_cost
-    from gps_idg.algorithms.ilqg import (
+    from gps_idg.maths.costs import youbot_cost
+    from gps_idg.maths.ilqg import (
         Model,
         TrajOptConfig,
         idg,

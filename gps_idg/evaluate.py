@@ -173,7 +173,7 @@ def _open_loop(V: np.ndarray):
 
 def _linear_attack(adv: dict, rows: Sequence[int]):
     """The clipped mean action of the stored adversary on the training-condition rows `rows`."""
-    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     K, k = np.asarray(adv["K"])[list(rows)], np.asarray(adv["k"])[list(rows)]
     eye = np.broadcast_to(np.eye(K.shape[-2]), K.shape[:-1] + (K.shape[-2],))

@@ -56,7 +56,7 @@ def policy_video(gps: Any, height: int = VIDEO_SIZE[0], width: int = VIDEO_SIZE[
     """Frames of the current policy's noiseless rollout on the first training condition, and the
     frame rate (one frame per control step, real time)."""
     from gps_idg import sampling
-    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
     from gps_idg.tasks import Observation, make_envs
 
     task = gps.task

@@ -36,7 +36,7 @@ from dm_control.rl.control import PhysicsError
 from scipy.ndimage import gaussian_filter1d
 
 from gps_idg.errors import require
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
     "NoiseConfig",

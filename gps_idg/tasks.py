@@ -12,7 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from gps_idg.algorithms import costs
+from gps_idg.maths import costs
 from gps_idg.config import require
 
 __all__ = [

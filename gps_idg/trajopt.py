@@ -22,7 +22,7 @@ rollout whose disturbance or state blows up (|v| > 1e8 N m, |x| > 1e6) stops the
 counted as diverged (MuJoCo would reset such a state silently).
 
 Costs (the seed paper's, scaled for our model; the defaults are those of
-``gps_idg.algorithms.costs.youbot_cost``):
+``gps_idg.maths.costs.youbot_cost``):
 
     l(x, u, v) = sqrt(pose_alpha + (q - q*)' diag(pose_weights) (q - q*))
                  + control_scale * C(u; control_weights)
@@ -58,10 +58,10 @@ from typing import Any, Literal
 import numpy as np
 
 from gps_idg import checkpoint
-from gps_idg.algorithms import costs
-from gps_idg.algorithms.idg import game_backward
-from gps_idg.algorithms.ilqg import Model, TrajOptConfig, idg, ilqg, initial_disturbance, lq_expansion
-from gps_idg.algorithms.lqr import lqr_backward
+from gps_idg.maths import costs
+from gps_idg.maths.idg import game_backward
+from gps_idg.maths.ilqg import Model, TrajOptConfig, idg, ilqg, initial_disturbance, lq_expansion
+from gps_idg.maths.lqr import lqr_backward
 from gps_idg.config import require
 
 __all__ = [
@@ -121,7 +121,7 @@ class TrajOptStageConfig:
     regulariser is wherever the schedule stood when the run stopped (up to ~30 after failed line
     searches, which damps the feedback)."""
     schedule: Literal["tassa", "paper"] = "tassa"
-    """Regularisation schedule of both solvers (gps_idg.algorithms.ilqg)."""
+    """Regularisation schedule of both solvers (gps_idg.maths.ilqg)."""
     max_iter: int = 50
     """Iteration limit of each solver run."""
     tol_rel: float = 1e-4

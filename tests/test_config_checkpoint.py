@@ -124,14 +124,14 @@ def test_monitor_documents_tags(tmp_path):
 # ------------------------------------------------------------------ one error for every check
 
 def _config_classes():
-    from gps_idg.algorithms.cstep import CStepConfig, StepSizeConfig
-    from gps_idg.algorithms.dynamics import DynamicsConfig, GMMPriorConfig
-    from gps_idg.algorithms.game_cstep import GameCStepConfig
+    from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
+    from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig
+    from gps_idg.maths.game_cstep import GameCStepConfig
     from gps_idg.algorithms.gps import AdversaryConfig, DisturbanceConfig, GameConfig, GPSConfig, GuardConfig
-    from gps_idg.algorithms.ilqg import TrajOptConfig
+    from gps_idg.maths.ilqg import TrajOptConfig
     from gps_idg.algorithms.robustness import RobustnessConfig
     from gps_idg.experiment import ExperimentConfig
-    from gps_idg.policies.linear_gaussian import InitLQRConfig
+    from gps_idg.maths.linear_gaussian import InitLQRConfig
     from gps_idg.policies.neural import PolicyNetConfig, SStepConfig
     from gps_idg.policies.prior import PolicyPriorConfig
     from gps_idg.sampling import NoiseConfig
@@ -223,7 +223,7 @@ def test_errors_module_is_the_shared_dependency_free_home_of_config_error():
 
     assert imports(root / "errors.py") <= {"__future__"}
     for maths in ("costs", "lqr", "idg", "dynamics", "cstep", "game_cstep", "ilqg"):
-        assert "gps_idg.config" not in imports(root / "algorithms" / f"{maths}.py"), maths
+        assert "gps_idg.config" not in imports(root / "maths" / f"{maths}.py"), maths
     err = ConfigError("a.b", "is\nwrong")
     assert str(err) == "a.b: is wrong"
     back = pickle.loads(pickle.dumps(err))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gps_idg.algorithms.costs import (
+from gps_idg.maths.costs import (
     CoshControlCost,
     CostSum,
     DisturbancePenalty,

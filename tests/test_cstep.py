@@ -1,4 +1,4 @@
-"""Tests of gps_idg.algorithms.cstep: the KL-constrained step, its dual search, the step-size rule."""
+"""Tests of gps_idg.maths.cstep: the KL-constrained step, its dual search, the step-size rule."""
 
 from types import SimpleNamespace
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from gps_idg.algorithms import cstep, lqr
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths import cstep, lqr
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 import precise_lq
 

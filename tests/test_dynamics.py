@@ -1,4 +1,4 @@
-"""Tests of gps_idg.algorithms.dynamics: GMM NIW prior and per-step MAP linear-Gaussian fits."""
+"""Tests of gps_idg.maths.dynamics: GMM NIW prior and per-step MAP linear-Gaussian fits."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 from sklearn.mixture import GaussianMixture
 
-from gps_idg.algorithms.dynamics import (
+from gps_idg.maths.dynamics import (
     DynamicsConfig,
     DynamicsModel,
     GaussianMixturePrior,

@@ -1,4 +1,4 @@
-"""Tests of gps_idg.algorithms.game_cstep: the KL-constrained LQ game step of robust GPS."""
+"""Tests of gps_idg.maths.game_cstep: the KL-constrained LQ game step of robust GPS."""
 
 from types import SimpleNamespace
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import root
 
-from gps_idg.algorithms import cstep, game_cstep, idg, lqr
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths import cstep, game_cstep, idg, lqr
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 import precise_lq
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gps_idg.algorithms import lqr
-from gps_idg.algorithms.dynamics import LinearGaussianDynamics
+from gps_idg.maths import lqr
+from gps_idg.maths.dynamics import LinearGaussianDynamics
 from gps_idg.algorithms.gps import GPS, GPSConfig, Quadratic, expand_cost, fold_final_cost
 from gps_idg.policies.neural import SStepConfig
 from gps_idg.tasks import TaskConfig, build_cost, make_envs
@@ -103,9 +103,9 @@ def test_gps_improves_the_peg_cost(algorithm):
 def test_failed_c_step_keeps_the_previous_controller():
     """A condition whose Q_uu cannot be made PD keeps its previous controller and eta (kl NaN,
     the step rule skips it next iteration); the others take their step."""
-    from gps_idg.algorithms import cstep as cstep_lib
+    from gps_idg.maths import cstep as cstep_lib
     from gps_idg.algorithms.gps import LocalControllers
-    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     rng = np.random.default_rng(0)
     M, T, dX, dU = 2, 5, 2, 1
@@ -113,7 +113,7 @@ def test_failed_c_step_keeps_the_previous_controller():
     Cm[1, :, dX:, dX:] = -1e30  # hopelessly concave in u: no eta can fix it
     ref = LinearGaussianPolicy(np.zeros((M, T, dU, dX)), np.zeros((M, T, dU)), np.ones((M, T, dU, dU)))
     previous = LinearGaussianPolicy(np.zeros((M, T, dU, dX)), np.full((M, T, dU), 0.3), np.ones((M, T, dU, dU)))
-    from gps_idg.algorithms.dynamics import DynamicsConfig
+    from gps_idg.maths.dynamics import DynamicsConfig
 
     local = LocalControllers(previous, DynamicsConfig(prior=None), rng, 0.5, 1.0, 1.0,
                              cstep_lib.StepSizeConfig(), cstep_lib.CStepConfig(max_eta=1e8))
@@ -132,7 +132,7 @@ def test_failed_c_step_keeps_the_previous_controller():
 
 def test_substituting_the_adversary_is_exact_on_the_closed_loop():
     from gps_idg.algorithms.gps import substitute_adversary
-    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     rng = np.random.default_rng(3)
     M, T, dX, dU, dV = 2, 3, 3, 2, 2
@@ -186,7 +186,7 @@ def test_on_and_off_policy_sampling(on_policy, monkeypatch):
     """Off-policy MDGPS samples the local controllers; on-policy samples the noisy network from
     the second iteration on (the first network is untrained), and still learns."""
     from gps_idg import sampling
-    from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     seen = []
     real = sampling.sample

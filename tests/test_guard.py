@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from gps_idg import sampling
-from gps_idg.algorithms.cstep import CStepConfig, StepSizeConfig
-from gps_idg.algorithms.dynamics import DynamicsConfig, GMMPriorConfig, LinearGaussianDynamics
+from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
+from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig, LinearGaussianDynamics
 from gps_idg.algorithms.gps import GPS, GPSConfig, GuardConfig, LocalControllers, diverged
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 from gps_idg.policies.neural import SStepConfig
 from gps_idg.sampling import NoiseConfig
 from gps_idg.tasks import TaskConfig, make_envs
@@ -441,7 +441,7 @@ def test_nan_in_the_fitted_dynamics_fails_that_condition_only(game):
     """A NaN in condition 1's real fitted dynamics: the real (game) C-step rejects it with a
     ValueError; condition 1 keeps its previous controller (and adversary) and eta, condition 0
     gets what the uncorrupted step gives it."""
-    from gps_idg.algorithms.dynamics import LinearGaussianDynamics
+    from gps_idg.maths.dynamics import LinearGaussianDynamics
     from gps_idg.algorithms.gps import GameConfig
 
     algo = GPSConfig(algorithm="mdgps_idg", game=GameConfig(gamma=1e3), **SMALL) if game else \
@@ -458,8 +458,8 @@ def test_nan_in_the_fitted_dynamics_fails_that_condition_only(game):
     before, eta = gps.local.controllers, gps.local.eta.copy()
     ref = gps.local.controllers
     if game:
-        from gps_idg.algorithms.game_cstep import kl_constrained_game_step
-        from gps_idg.algorithms import cstep
+        from gps_idg.maths.game_cstep import kl_constrained_game_step
+        from gps_idg.maths import cstep
 
         eps = cstep.kl_epsilon(gps.local.kl_step, gps.local.step_mult, ref.T)
         with pytest.raises(ValueError, match="Fm is not finite"):
@@ -486,7 +486,7 @@ def _ill_conditioned_covariance(dU, rng):
     """A covariance that LinearGaussianPolicy accepts (its Cholesky factor exists) but whose
     precision is numerically indefinite (eigenvalues from 1e-18 to 1): a nearly deterministic
     controller, the kind a policy linearisation can produce."""
-    from gps_idg.algorithms import lqr
+    from gps_idg.maths import lqr
 
     for _ in range(5000):
         Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
@@ -508,7 +508,7 @@ def test_linalg_error_in_the_c_step_fails_that_condition_only():
     """Condition 1's reference controller is nearly deterministic: the real C-step's KL raises
     numpy's LinAlgError (not a NonPositiveDefiniteError); condition 1 keeps its previous
     controller, condition 0 takes its step."""
-    from gps_idg.algorithms import cstep
+    from gps_idg.maths import cstep
 
     gps = GPS(GPSConfig(algorithm="traj_opt", **SMALL), FAULT_TASK, seed=0)
     gps.iteration()

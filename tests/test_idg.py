@@ -1,11 +1,11 @@
-"""Tests for gps_idg.algorithms.idg: the LQ game backward pass and the critical gamma."""
+"""Tests for gps_idg.maths.idg: the LQ game backward pass and the critical gamma."""
 
 import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from gps_idg.algorithms.idg import closed_loop_hinf_sq, critical_gamma, game_backward
-from gps_idg.algorithms.lqr import lqr_backward
+from gps_idg.maths.idg import closed_loop_hinf_sq, critical_gamma, game_backward
+from gps_idg.maths.lqr import lqr_backward
 
 
 def random_game(rng, lead, T, dX, dU, dV, gamma, scale=0.3):

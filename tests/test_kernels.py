@@ -1,4 +1,4 @@
-"""The compiled backward passes (gps_idg.algorithms.kernels) against the numpy reference.
+"""The compiled backward passes (gps_idg.maths.kernels) against the numpy reference.
 
 Every case runs through the public ``lqr_backward`` / ``game_backward`` with both backends, in
 both kernel layouts (rows: small batches or large states; lanes: batches of small problems),
@@ -9,9 +9,9 @@ regularisation, terminal values and batch axes.
 import numpy as np
 import pytest
 
-from gps_idg.algorithms import kernels
-from gps_idg.algorithms.idg import game_backward
-from gps_idg.algorithms.lqr import lqr_backward
+from gps_idg.maths import kernels
+from gps_idg.maths.idg import game_backward
+from gps_idg.maths.lqr import lqr_backward
 
 LQR_FIELDS = ("K", "k", "Vxx", "Vx", "Quu_chol", "Linv_T", "pd", "Qtt", "Qt", "dV", "Vc")
 GAME_FIELDS = ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "u_ok", "v_ok", "Qtt", "dV", "Vc")

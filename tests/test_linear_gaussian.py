@@ -1,9 +1,9 @@
-"""Tests of gps_idg.policies.linear_gaussian: the controller object and the LQR initialisation."""
+"""Tests of gps_idg.maths.linear_gaussian: the controller object and the LQR initialisation."""
 
 import numpy as np
 import pytest
 
-from gps_idg.policies.linear_gaussian import (
+from gps_idg.maths.linear_gaussian import (
     InitLQRConfig,
     LinearGaussianPolicy,
     guess_dynamics,

@@ -1,10 +1,10 @@
-"""Tests for gps_idg.algorithms.lqr against analytic and independent answers."""
+"""Tests for gps_idg.maths.lqr against analytic and independent answers."""
 
 import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from gps_idg.algorithms.lqr import (
+from gps_idg.maths.lqr import (
     LinearGaussianGains,
     forward_gaussian,
     lqr_backward,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 from gps_idg.sampling import NoiseConfig, Samples, sample, sample_noiseless, smoothed_noise
 
 
@@ -191,7 +191,7 @@ def test_controllers_are_evaluated_once_per_step_for_all_samples():
 def test_peg_insertion_rollouts_of_the_initial_controller():
     """The real task: LQR initial controllers, a replay through step_state, reproducibility."""
     from gps_idg import envs as gps_envs
-    from gps_idg.policies.linear_gaussian import init_lqr
+    from gps_idg.maths.linear_gaussian import init_lqr
 
     pr2_gains = np.array([3.09, 1.08, 0.393, 0.674, 0.111, 0.152, 0.098])
     envs = [gps_envs.make("peg_insertion", condition=c, seed=0) for c in range(2)]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gps_idg import envs, run
-from gps_idg.algorithms import costs
+from gps_idg.maths import costs
 from gps_idg.config import load_experiment
 from gps_idg.tasks import AppliedControlCost, NavigationCostConfig, TaskConfig, build_cost
 from ci_settings import CI_SWEEP, sets

@@ -18,7 +18,7 @@ What differs from the peg experiment, and why (docs/youbot_gps.md):
 
 from gps_idg.algorithms.gps import GPSConfig
 from gps_idg.experiment import ExperimentConfig
-from gps_idg.policies.linear_gaussian import InitLQRConfig
+from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig
 
 TASK = TaskConfig(env="youbot", train_conditions=(0, 1, 2, 3), heldout_conditions=(4, 5),

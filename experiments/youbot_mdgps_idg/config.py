@@ -16,7 +16,7 @@ Needs `GameConfig.gamma_schedule` in gps_idg/algorithms/gps.py.
 from gps_idg.algorithms.gps import AdversaryConfig, GameConfig, GPSConfig
 from gps_idg.algorithms.robustness import RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
-from gps_idg.policies.linear_gaussian import InitLQRConfig
+from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig
 
 TASK = TaskConfig(env="youbot", train_conditions=(0, 1, 2, 3), heldout_conditions=(4, 5),

@@ -21,7 +21,7 @@ The gammas bracket the transition: at 30 the policy is unaffected, at 0.1 it fai
 from gps_idg.algorithms.gps import AdversaryConfig, GPSConfig
 from gps_idg.algorithms.robustness import RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
-from gps_idg.policies.linear_gaussian import InitLQRConfig
+from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig
 
 TASK = TaskConfig(env="youbot", train_conditions=(0, 1, 2, 3), heldout_conditions=(4, 5),

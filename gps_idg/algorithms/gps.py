@@ -33,12 +33,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from gps_idg import sampling
-from gps_idg.algorithms import costs as costs_lib
-from gps_idg.algorithms import cstep as cstep_lib
-from gps_idg.algorithms.game_cstep import GameCStepConfig, GameCStepResult, kl_constrained_game_step
-from gps_idg.algorithms.dynamics import DynamicsConfig, DynamicsModel, GMMPriorConfig, LinearGaussianDynamics
+from gps_idg.maths import costs as costs_lib
+from gps_idg.maths import cstep as cstep_lib
+from gps_idg.maths.game_cstep import GameCStepConfig, GameCStepResult, kl_constrained_game_step
+from gps_idg.maths.dynamics import DynamicsConfig, DynamicsModel, GMMPriorConfig, LinearGaussianDynamics
 from gps_idg.config import require
-from gps_idg.policies.linear_gaussian import InitLQRConfig, LinearGaussianPolicy, init_lqr
+from gps_idg.maths.linear_gaussian import InitLQRConfig, LinearGaussianPolicy, init_lqr
 from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig, SStepConfig
 from gps_idg.policies.prior import PolicyPriorConfig, PolicyPriorGMM
 from gps_idg.sampling import NoiseConfig
@@ -493,7 +493,7 @@ class LocalControllers:
     def prediction_errors(self, X_all: np.ndarray, W: np.ndarray) -> np.ndarray:
         """[M] one-step prediction error of the current fitted dynamics on new samples (NaN
         before the first fit, or where the samples are not finite)."""
-        from gps_idg.algorithms.dynamics import prediction_error
+        from gps_idg.maths.dynamics import prediction_error
 
         if self.dynamics is None:
             return np.full(self.M, np.nan)

@@ -47,7 +47,7 @@ from threadpoolctl import threadpool_limits
 
 from gps_idg import checkpoint, workers
 from gps_idg.algorithms.gps import AdversaryConfig
-from gps_idg.algorithms.idg import closed_loop_hinf_sq, critical_gamma
+from gps_idg.maths.idg import closed_loop_hinf_sq, critical_gamma
 from gps_idg.config import require
 from gps_idg.sampling import NoiseConfig
 

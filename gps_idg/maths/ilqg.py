@@ -53,9 +53,9 @@ from typing import Any, Literal
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from gps_idg.algorithms.costs import TrajectoryCost
-from gps_idg.algorithms.idg import GameResult, game_backward
-from gps_idg.algorithms.lqr import LQRResult, lqr_backward
+from gps_idg.maths.costs import TrajectoryCost
+from gps_idg.maths.idg import GameResult, game_backward
+from gps_idg.maths.lqr import LQRResult, lqr_backward
 from gps_idg.errors import require
 
 __all__ = [

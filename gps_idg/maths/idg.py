@@ -1,6 +1,6 @@
 """Two-player zero-sum LQ game backward pass (exact saddle point) and the critical gamma.
 
-Notation (batch axes ``...`` lead every array; see also ``gps_idg.algorithms.lqr``):
+Notation (batch axes ``...`` lead every array; see also ``gps_idg.maths.lqr``):
 
 ==================  ===============================  ===========================================
 symbol              shape                            meaning
@@ -57,8 +57,7 @@ import functools
 
 import numpy as np
 
-from gps_idg.algorithms import kernels
-from gps_idg.algorithms.lqr import (
+from gps_idg.maths.lqr import (
     _batch_major,
     _check_shapes,
     _CholWithInverse,
@@ -238,6 +237,8 @@ def game_backward(
     lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
     Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
     if backend == "compiled":
+        from gps_idg.maths import kernels  # numba: imported where it runs
+
         Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
         out = kernels.game_pass(Fm_b, fv_b, Cm_b, cv_b, dU, mu_u, mu_v, Vxx_T, Vx_T)
         Kw, kw, Vxx, Vx, u_ok, v_ok, solved = (a.reshape(lead + a.shape[1:]) for a in out)

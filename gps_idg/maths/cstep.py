@@ -30,9 +30,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from gps_idg.algorithms import lqr
+from gps_idg.maths import lqr
 from gps_idg.errors import require
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
     "CStepConfig",

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gps_idg.algorithms import lqr
+from gps_idg.maths import lqr
 from gps_idg.errors import require
 
 __all__ = ["LinearGaussianPolicy", "InitLQRConfig", "guess_dynamics", "init_lqr"]

@@ -46,8 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from gps_idg.algorithms import lqr
-from gps_idg.algorithms.cstep import (
+from gps_idg.maths import lqr
+from gps_idg.maths.cstep import (
     CStepConfig,
     ConditionStepError,
     NonPositiveDefiniteError,
@@ -56,9 +56,9 @@ from gps_idg.algorithms.cstep import (
     _precision_to_covar,
     affine_substitution,
 )
-from gps_idg.algorithms.idg import GameResult, game_backward
+from gps_idg.maths.idg import GameResult, game_backward
 from gps_idg.errors import require
-from gps_idg.policies.linear_gaussian import LinearGaussianPolicy
+from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
     "GameCStepConfig",

@@ -52,8 +52,6 @@ from typing import Any
 
 import numpy as np
 
-from gps_idg.algorithms import kernels
-
 __all__ = [
     "LQRResult",
     "LinearGaussianGains",
@@ -370,7 +368,7 @@ def lqr_backward(
       reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
       Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
       Vx_final: terminal value gradient [..., dX] (default zero).
-      backend: "compiled" (default: the numba kernels of ``gps_idg.algorithms.kernels``) or
+      backend: "compiled" (default: the numba kernels of ``gps_idg.maths.kernels``) or
         "numpy" (the same recursion in batched numpy calls; the reference the tests compare
         against). The two agree to rounding.
 
@@ -398,6 +396,8 @@ def lqr_backward(
     dU = n - dX
     Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
     if backend == "compiled":
+        from gps_idg.maths import kernels  # numba: imported where it runs
+
         Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
         K, k, Vxx, Vx, L, Lit, pd = kernels.lqr_pass(Fm_b, fv_b, Cm_b, cv_b, reg, Vxx_T, Vx_T)
         shaped = (a.reshape(lead + a.shape[1:]) for a in (K, k, Vxx, Vx, L, Lit, pd))

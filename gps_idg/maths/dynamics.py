@@ -47,14 +47,15 @@ import functools
 import math
 import warnings
 from collections.abc import Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.mixture import GaussianMixture
 from threadpoolctl import ThreadpoolController
 
 from gps_idg.errors import require
+
+if TYPE_CHECKING:  # scikit-learn is imported where a mixture is fitted
+    from sklearn.mixture import GaussianMixture
 
 __all__ = [
     "NIWPrior",
@@ -438,6 +439,8 @@ class GaussianMixturePrior:
         K = cluster_count(P, self.config)
         cold = self.gmm is None or self.gmm.n_components != K or self.gmm.means_.shape[1] != points.shape[1]
         if cold:
+            from sklearn.mixture import GaussianMixture  # scikit-learn: imported where it runs
+
             self.gmm = GaussianMixture(
                 n_components=K,
                 covariance_type="full",
@@ -499,6 +502,8 @@ class GaussianMixturePrior:
 @contextlib.contextmanager
 def _no_convergence_warning():
     """Silence scikit-learn's ConvergenceWarning; convergence is reported in the diagnostics."""
+    from sklearn.exceptions import ConvergenceWarning
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         yield

@@ -22,7 +22,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 from gps_idg import sampling  # noqa: E402
-from gps_idg.algorithms.gps import GPS, GPSConfig  # noqa: E402
+from gps_idg.loop.configs import GPSConfig
+from gps_idg.loop.gps import GPS  # noqa: E402
 from gps_idg.tasks import TaskConfig  # noqa: E402
 
 

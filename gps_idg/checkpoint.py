@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from gps_idg.errors import ConfigError, one_line
 
@@ -38,6 +37,8 @@ _TUPLE_TAG = "__tuple__"
 
 def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
+        import torch  # imported where it is used: a config loads without it
+
         return {_NUMPY_TAG: torch.from_numpy(np.ascontiguousarray(obj).copy())}
     if isinstance(obj, np.generic):
         return obj.item()
@@ -85,6 +86,8 @@ def save(path: str | Path, state: Any) -> None:
     The checkpoint is serialised in memory and then written, so a failed write (a full disk)
     raises the system's own OSError (`[Errno 28] No space left on device: path`), not the
     serialiser's."""
+    import torch
+
     buffer = io.BytesIO()
     torch.save(_encode(state), buffer)
     data = buffer.getvalue()
@@ -93,6 +96,8 @@ def save(path: str | Path, state: Any) -> None:
 
 def load(path: str | Path) -> Any:
     """Load a checkpoint written by `save` (weights-only: no code runs on load)."""
+    import torch
+
     return _decode(torch.load(Path(path), map_location="cpu", weights_only=True))
 
 

@@ -140,7 +140,8 @@ def load_payload(path: str | Path) -> dict:
 def load_policy(path_or_payload: str | Path | dict) -> Any:
     """The `GaussianMLPPolicy` of a policy.pt (path or loaded payload), in eval mode."""
     from gps_idg.config import from_dict
-    from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig
+    from gps_idg.policies.neural import GaussianMLPPolicy
+    from gps_idg.policies.neural_config import PolicyNetConfig
 
     payload = path_or_payload if isinstance(path_or_payload, dict) else load_payload(path_or_payload)
     config = from_dict(PolicyNetConfig, payload["architecture"], "architecture")

@@ -324,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from gps_idg.algorithms.gps import NoConditionLeftError
+    from gps_idg.loop.faults import NoConditionLeftError
     from gps_idg.experiment import release_run_lock, run_experiment
 
     try:

@@ -33,7 +33,6 @@ from typing import Callable, Protocol, Sequence, Union
 
 import numpy as np
 from dm_control.rl.control import PhysicsError
-from scipy.ndimage import gaussian_filter1d
 
 from gps_idg.errors import require
 from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
@@ -141,6 +140,8 @@ def smoothed_noise(shape: tuple[int, ...], rng: np.random.Generator, config: Noi
     """
     noise = rng.standard_normal(shape)
     if config.smooth and shape[-2] > 1:
+        from scipy.ndimage import gaussian_filter1d  # scipy: imported where it runs
+
         noise = gaussian_filter1d(noise, config.smooth_noise_var, axis=-2, mode="reflect")
         if config.smooth_noise_renormalize:
             noise = noise / np.sqrt(np.var(noise, axis=-2, keepdims=True))

@@ -165,7 +165,8 @@ def state_file(state: object) -> bytes:
 
 
 def policy_state(hidden: tuple[int, ...]) -> dict:
-    from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig
+    from gps_idg.policies.neural import GaussianMLPPolicy
+    from gps_idg.policies.neural_config import PolicyNetConfig
 
     return {"gps": {"policy": GaussianMLPPolicy(26, 7, PolicyNetConfig(hidden=hidden)).state_dict(),
                     "iteration_index": 1}}
@@ -298,17 +299,17 @@ case("config-foreign-dataclass", "CONFIG", lambda w: [str(experiment_dir(w, """
     CONFIG = Mine()
     """)), "--logdir", "r"])
 case("config-invalid-inside", "kl_step", lambda w: [str(experiment_dir(w, """
-    from gps_idg.algorithms.gps import GPSConfig
+    from gps_idg.loop.configs import GPSConfig
     from gps_idg.experiment import ExperimentConfig
     CONFIG = ExperimentConfig(name="x", gps=GPSConfig(kl_step=-1.0))
     """)), "--logdir", "r"])
 case("config-infinite-inside", "gps.kl_step", lambda w: [str(experiment_dir(w, """
-    from gps_idg.algorithms.gps import GPSConfig
+    from gps_idg.loop.configs import GPSConfig
     from gps_idg.experiment import ExperimentConfig
     CONFIG = ExperimentConfig(name="x", gps=GPSConfig(kl_step=float("inf")))
     """)), "--logdir", "r"])
 case("config-wrong-type-inside", "task", lambda w: [str(experiment_dir(w, """
-    from gps_idg.algorithms.gps import GPSConfig
+    from gps_idg.loop.configs import GPSConfig
     from gps_idg.experiment import ExperimentConfig
     CONFIG = ExperimentConfig(name="x", task="peg", gps=GPSConfig())
     """)), "--logdir", "r"])

@@ -127,12 +127,12 @@ def _config_classes():
     from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
     from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig
     from gps_idg.maths.game_cstep import GameCStepConfig
-    from gps_idg.algorithms.gps import AdversaryConfig, DisturbanceConfig, GameConfig, GPSConfig, GuardConfig
+    from gps_idg.loop.configs import AdversaryConfig, DisturbanceConfig, GameConfig, GPSConfig, GuardConfig
     from gps_idg.maths.ilqg import TrajOptConfig
-    from gps_idg.algorithms.robustness import RobustnessConfig
+    from gps_idg.stages.robustness import RobustnessConfig
     from gps_idg.experiment import ExperimentConfig
     from gps_idg.maths.linear_gaussian import InitLQRConfig
-    from gps_idg.policies.neural import PolicyNetConfig, SStepConfig
+    from gps_idg.policies.neural_config import PolicyNetConfig, SStepConfig
     from gps_idg.policies.prior import PolicyPriorConfig
     from gps_idg.sampling import NoiseConfig
     from gps_idg.tasks import NavigationCostConfig, PegCostConfig, TaskConfig

@@ -91,7 +91,8 @@ def test_torchscript_runs_without_gps_idg_and_matches_the_network(robust_run, tm
 
 def test_torchscript_with_goal_input_matches_the_observation_map():
     """A youBot-style policy reading the goal: module(x, goal) is the network on [x, goal - xy]."""
-    from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig
+    from gps_idg.policies.neural import GaussianMLPPolicy
+    from gps_idg.policies.neural_config import PolicyNetConfig
     from gps_idg.tasks import Observation
 
     policy = GaussianMLPPolicy(8, 4, PolicyNetConfig(hidden=(16,)), seed=1)

@@ -7,8 +7,10 @@ import pytest
 
 from gps_idg.maths import lqr
 from gps_idg.maths.dynamics import LinearGaussianDynamics
-from gps_idg.algorithms.gps import GPS, GPSConfig, Quadratic, expand_cost, fold_final_cost
-from gps_idg.policies.neural import SStepConfig
+from gps_idg.loop.configs import GPSConfig
+from gps_idg.loop.expansion import Quadratic, expand_cost, fold_final_cost
+from gps_idg.loop.gps import GPS
+from gps_idg.policies.neural_config import SStepConfig
 from gps_idg.tasks import TaskConfig, build_cost, make_envs
 
 
@@ -104,7 +106,7 @@ def test_failed_c_step_keeps_the_previous_controller():
     """A condition whose Q_uu cannot be made PD keeps its previous controller and eta (kl NaN,
     the step rule skips it next iteration); the others take their step."""
     from gps_idg.maths import cstep as cstep_lib
-    from gps_idg.algorithms.gps import LocalControllers
+    from gps_idg.loop.controllers import LocalControllers
     from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     rng = np.random.default_rng(0)
@@ -131,7 +133,7 @@ def test_failed_c_step_keeps_the_previous_controller():
 
 
 def test_substituting_the_adversary_is_exact_on_the_closed_loop():
-    from gps_idg.algorithms.gps import substitute_adversary
+    from gps_idg.loop.expansion import substitute_adversary
     from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
     rng = np.random.default_rng(3)

@@ -8,9 +8,12 @@ import pytest
 from gps_idg import sampling
 from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
 from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig, LinearGaussianDynamics
-from gps_idg.algorithms.gps import GPS, GPSConfig, GuardConfig, LocalControllers, diverged
+from gps_idg.loop.configs import GPSConfig, GuardConfig
+from gps_idg.loop.controllers import LocalControllers
+from gps_idg.loop.faults import diverged
+from gps_idg.loop.gps import GPS
 from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
-from gps_idg.policies.neural import SStepConfig
+from gps_idg.policies.neural_config import SStepConfig
 from gps_idg.sampling import NoiseConfig
 from gps_idg.tasks import TaskConfig, make_envs
 
@@ -370,7 +373,7 @@ def test_exploding_disturbance_is_caught_by_the_rollout_and_rejected():
     raises its instability warning, the rollout marks those samples diverged (NaN) instead of
     carrying MuJoCo's reset state into the dynamics fit, and the condition keeps its previous
     controller and adversary; condition 0 learns on."""
-    from gps_idg.algorithms.gps import GameConfig
+    from gps_idg.loop.configs import GameConfig
 
     cfg = GPSConfig(algorithm="mdgps_idg", game=GameConfig(max_disturbance=0.0, gamma=1e3), **WITH_PRIOR)
     gps = GPS(cfg, FAULT_TASK, seed=0)
@@ -419,7 +422,7 @@ def test_failed_mixture_fit_keeps_the_previous_controller_and_model():
 def _c_step_inputs(gps):
     """Real C-step inputs of the next iteration: samples of the current controllers, the fitted
     dynamics and the cost expansion (what GPS._iteration computes)."""
-    from gps_idg.algorithms.gps import expand_cost, fold_final_cost
+    from gps_idg.loop.expansion import expand_cost, fold_final_cost
 
     s = sampling.sample(gps.envs, gps.local.controllers, 3, gps.rng, gps.config.noise,
                         adversary=None if gps.adversary is None else gps.adversary)
@@ -442,7 +445,7 @@ def test_nan_in_the_fitted_dynamics_fails_that_condition_only(game):
     ValueError; condition 1 keeps its previous controller (and adversary) and eta, condition 0
     gets what the uncorrupted step gives it."""
     from gps_idg.maths.dynamics import LinearGaussianDynamics
-    from gps_idg.algorithms.gps import GameConfig
+    from gps_idg.loop.configs import GameConfig
 
     algo = GPSConfig(algorithm="mdgps_idg", game=GameConfig(gamma=1e3), **SMALL) if game else \
         GPSConfig(algorithm="traj_opt", **SMALL)
@@ -531,7 +534,7 @@ def test_linalg_error_in_the_c_step_fails_that_condition_only():
 
 
 def test_no_condition_left_stops_the_run_with_one_line(monkeypatch):
-    from gps_idg.algorithms.gps import NoConditionLeftError
+    from gps_idg.loop.faults import NoConditionLeftError
 
     real = sampling.sample
 
@@ -574,6 +577,6 @@ def test_a_diverging_sample_is_marked_and_the_others_are_untouched():
     keep = np.ones((2, 3), dtype=bool)
     keep[1, 2] = False
     np.testing.assert_array_equal(a.X[keep], b.X[keep])
-    from gps_idg.algorithms.gps import sample_faults
+    from gps_idg.loop.faults import sample_faults
 
     assert sample_faults(a, np.zeros(2)) == ["", "the simulation diverged in 1 of 3 samples"]

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig, SStepConfig, normalise_weights
+from gps_idg.policies.neural import GaussianMLPPolicy, normalise_weights
+from gps_idg.policies.neural_config import PolicyNetConfig, SStepConfig
 
 FAST = SStepConfig(iterations=1500)
 

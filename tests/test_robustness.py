@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from gps_idg import run
-from gps_idg.algorithms.robustness import (
+from gps_idg.stages.robustness import (
     Acceptance,
     Censored,
     RobustnessConfig,
@@ -23,14 +23,13 @@ from gps_idg.algorithms.robustness import (
     accepted,
     bisect_gamma_star,
     censored_gamma_star,
-    closed_loop_hinf_sq,
     cost_double_gamma,
-    critical_gamma,
     gamma_star,
     pooled,
     tradeoff_area,
 )
 from gps_idg.config import ConfigError
+from gps_idg.maths.idg import closed_loop_hinf_sq, critical_gamma
 from ci_settings import CI_GPS, CI_SWEEP, sets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -349,9 +348,12 @@ def test_evaluation_over_rollouts_on_the_real_adversary():
     `best_adversary` reproduces the adversary's own noiseless evaluation, the noisy rollouts
     change the costs, the same seed gives the same numbers, and the draws do not depend on
     the attack (common random numbers: without action noise, nothing changes)."""
-    from gps_idg.algorithms.gps import Adversary, AdversaryConfig, disturbance_scale
-    from gps_idg.algorithms.robustness import _frozen_policy, evaluate_rollouts
-    from gps_idg.policies.neural import GaussianMLPPolicy, PolicyNetConfig
+    from gps_idg.loop.adversary import Adversary
+    from gps_idg.loop.configs import AdversaryConfig
+    from gps_idg.loop.disturbance import disturbance_scale
+    from gps_idg.stages.robustness import _frozen_policy, evaluate_rollouts
+    from gps_idg.policies.neural import GaussianMLPPolicy
+    from gps_idg.policies.neural_config import PolicyNetConfig
     from gps_idg.sampling import NoiseConfig
     from gps_idg.tasks import TaskConfig, make_envs
 
@@ -559,7 +561,7 @@ def test_critical_gamma_is_the_squared_hinf_norm():
 def test_chart_draws_sweeps_without_a_positive_finite_value(cost, effort):
     """A sweep whose costs are all non-finite (every gamma unjudged) or non-positive, with no
     attack of positive effort, still gives a chart (log axes only where there is data for them)."""
-    from gps_idg.algorithms.robustness import plot_robustness
+    from gps_idg.stages.robustness import plot_robustness
 
     rows = [{"gamma": g, "adversary_cost": cost, "policy_cost": cost, "success_rate": 1.0, "accepted": None,
              "status": "nonfinite", "effort": effort, "cost_ratio": cost} for g in (0.01, 1.0, 100.0)]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gps_idg import checkpoint, run
-from gps_idg.algorithms.gps import GPS
+from gps_idg.loop.gps import GPS
 from gps_idg.monitor import tag_is_documented
 from ci_settings import CI_GPS, sets
 

@@ -76,7 +76,7 @@ def reference(tmp_path_factory) -> dict:
             out = root / "out"
             buf = io.StringIO()
             tic = time.perf_counter()
-            from gps_idg.algorithms.robustness import FAULT_ENV
+            from gps_idg.stages.robustness import FAULT_ENV
 
             os.environ[FAULT_ENV] = FAULTS  # inherited by the study's workers
             try:

@@ -17,7 +17,7 @@ import pytest
 from gps_idg import run
 from gps_idg.config import ConfigError, load_experiment
 from gps_idg.monitor import Monitor, tag_is_documented
-from gps_idg.trajopt import (
+from gps_idg.stages.trajopt import (
     CSV_COLUMNS,
     PAPER_GAMMAS,
     TrajOptStageConfig,

@@ -5,7 +5,7 @@ conditions (base offsets +-0.08 m), 12 iterations, 5 samples per condition, a 40
 dynamics prior, a 42x42 ReLU network trained for 4000 steps per iteration.
 """
 
-from gps_idg.algorithms.gps import GPSConfig
+from gps_idg.loop.configs import GPSConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.tasks import TaskConfig
 

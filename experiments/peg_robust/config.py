@@ -8,8 +8,8 @@ scale. With the torque cost's own weights (1e-3 / PR2_GAINS) the same transition
 higher, between gamma = 1e3 and 1e4 (docs/robustness.md).
 """
 
-from gps_idg.algorithms.gps import AdversaryConfig, GPSConfig
-from gps_idg.algorithms.robustness import PAPER_GAMMAS, RobustnessConfig
+from gps_idg.loop.configs import AdversaryConfig, GPSConfig
+from gps_idg.stages.robustness import PAPER_GAMMAS, RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.tasks import PR2_GAINS, TaskConfig
 

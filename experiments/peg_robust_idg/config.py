@@ -6,8 +6,8 @@ at a gamma where the MDGPS policy is already degraded, so the local controllers 
 distilled from them) learn to resist it.
 """
 
-from gps_idg.algorithms.gps import AdversaryConfig, GameConfig, GPSConfig
-from gps_idg.algorithms.robustness import PAPER_GAMMAS, RobustnessConfig
+from gps_idg.loop.configs import AdversaryConfig, GameConfig, GPSConfig
+from gps_idg.stages.robustness import PAPER_GAMMAS, RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.tasks import PR2_GAINS, TaskConfig
 

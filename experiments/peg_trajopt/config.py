@@ -1,6 +1,6 @@
 """Peg insertion with trajectory optimisation only (local linear-Gaussian controllers, no network)."""
 
-from gps_idg.algorithms.gps import GPSConfig
+from gps_idg.loop.configs import GPSConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.tasks import TaskConfig
 

@@ -5,7 +5,7 @@ of the same energy. Tables and the differences from the paper: docs/youbot_resul
 """
 
 from gps_idg.experiment import ExperimentConfig
-from gps_idg.trajopt import PAPER_GAMMAS, TrajOptStageConfig
+from gps_idg.stages.trajopt import PAPER_GAMMAS, TrajOptStageConfig
 
 CONFIG = ExperimentConfig(
     name="youbot_idg",

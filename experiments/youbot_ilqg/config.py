@@ -7,7 +7,7 @@ The comparison of iLQG with iDG under the trained adversaries is in experiments/
 """
 
 from gps_idg.experiment import ExperimentConfig
-from gps_idg.trajopt import TrajOptStageConfig
+from gps_idg.stages.trajopt import TrajOptStageConfig
 
 CONFIG = ExperimentConfig(
     name="youbot_ilqg",

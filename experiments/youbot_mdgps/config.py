@@ -16,7 +16,7 @@ What differs from the peg experiment, and why (docs/youbot_gps.md):
   the fitted dynamics (clamped actuators) are wrong, and the rollouts diverge.
 """
 
-from gps_idg.algorithms.gps import GPSConfig
+from gps_idg.loop.configs import GPSConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig

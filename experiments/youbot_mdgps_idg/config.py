@@ -10,11 +10,11 @@ controllers even gamma = 10 leaves no bounded game within the KL bound). So the 
 iterations play a negligible adversary (gamma = 1e4, numerically the single-player C-step), then
 gamma falls to 2, the smallest value at which the game C-step still meets its KL bound on every
 condition (from 1.7 down the dual search misses the bound, and at 1 the rollouts diverge).
-Needs `GameConfig.gamma_schedule` in gps_idg/algorithms/gps.py.
+Needs `GameConfig.gamma_schedule` in gps_idg/loop/configs.py.
 """
 
-from gps_idg.algorithms.gps import AdversaryConfig, GameConfig, GPSConfig
-from gps_idg.algorithms.robustness import RobustnessConfig
+from gps_idg.loop.configs import AdversaryConfig, GameConfig, GPSConfig
+from gps_idg.stages.robustness import RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig

@@ -18,8 +18,8 @@ Adversary settings, and why (docs/youbot_gps.md):
 The gammas bracket the transition: at 30 the policy is unaffected, at 0.1 it fails.
 """
 
-from gps_idg.algorithms.gps import AdversaryConfig, GPSConfig
-from gps_idg.algorithms.robustness import RobustnessConfig
+from gps_idg.loop.configs import AdversaryConfig, GPSConfig
+from gps_idg.stages.robustness import RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
 from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.tasks import NavigationCostConfig, TaskConfig

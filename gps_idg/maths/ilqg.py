@@ -51,7 +51,6 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from gps_idg.maths.costs import TrajectoryCost
 from gps_idg.maths.idg import GameResult, game_backward
@@ -144,6 +143,8 @@ def initial_disturbance(
     """
     w = rng.standard_normal((T, dV))
     if smooth > 0:
+        from scipy.ndimage import gaussian_filter1d  # scipy: imported where it runs
+
         w = gaussian_filter1d(w, smooth, axis=0, mode="nearest")
         w = w / np.maximum(w.std(axis=0, keepdims=True), 1e-12)
     return np.sqrt(variance) * w

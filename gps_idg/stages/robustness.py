@@ -1,8 +1,8 @@
 """The brittleness test: an adversary per gamma against a frozen policy, the robustness curve, gamma*.
 
-For each gamma of a sweep, `gps.Adversary` trains linear-Gaussian adversaries (GPS on the
-disturbance v, added to the policy's torques in the same episode) that maximise
-E[sum_t c(x_t, u_t) - gamma g(v_t)]. Per gamma we record the adversary's objective, the policy's
+For each gamma of a sweep, `gps_idg.loop.adversary.Adversary` trains linear-Gaussian
+adversaries (GPS on the disturbance v, added to the policy's torques in the same episode) that
+maximise E[sum_t c(x_t, u_t) - gamma g(v_t)]. Per gamma we record the adversary's objective, the policy's
 cost, success and final distance under attack, and the adversary's effort sum_t g(v_t).
 
 Evaluation: the nominal policy and the policy under each gamma's best adversary are rolled out
@@ -46,8 +46,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from gps_idg import checkpoint, workers
-from gps_idg.algorithms.gps import AdversaryConfig
-from gps_idg.maths.idg import closed_loop_hinf_sq, critical_gamma
+from gps_idg.loop.configs import AdversaryConfig
 from gps_idg.config import require
 from gps_idg.sampling import NoiseConfig
 
@@ -67,8 +66,6 @@ __all__ = [
     "FAULT_ENV",
     "evaluate_rollouts",
     "pooled",
-    "critical_gamma",
-    "closed_loop_hinf_sq",
     "plot_robustness",
 ]
 
@@ -386,7 +383,7 @@ def evaluate_rollouts(envs: Sequence[Any], cost_fns: Sequence[Any], policy_act: 
     ``eval_cost`` and ``eval_final_distance``, and the noiseless rollout's ``eval_success``.
     """
     from gps_idg import sampling
-    from gps_idg.algorithms.gps import state_metrics
+    from gps_idg.loop.metrics import state_metrics
 
     parts = [sampling.sample_noiseless(envs, policy_act, adversary=adversary_act)]
     if rollouts > 0:
@@ -453,7 +450,7 @@ def _frozen_policy(payload: dict):
 def _evaluate(payload: dict, envs: Sequence[Any], cost_fns: Sequence[Any], act: Callable,
               adversary_act: Callable | None) -> dict[str, list]:
     """`evaluate_rollouts` with the payload's settings (the same seed for every gamma)."""
-    from gps_idg.algorithms.gps import disturbance_scale
+    from gps_idg.loop.disturbance import disturbance_scale
 
     rollouts, noise = payload["evaluation"]
     scale = disturbance_scale(payload["task"], (), int(envs[0].dU))  # the task's torque scale
@@ -494,7 +491,7 @@ def _run_gamma(payload: dict) -> dict:
     noiseless evaluation of the best adversary per condition (`Adversary.run`) and its
     evaluation over several rollouts (`success_rate`, `eval_cost`, `eval_final_distance`).
     `attempts` is the payload's `attempt` (1, or 2 for the retry)."""
-    from gps_idg.algorithms.gps import Adversary
+    from gps_idg.loop.adversary import Adversary
 
     gamma = payload["gamma"]
     attempt = int(payload.get("attempt", 1))
@@ -530,7 +527,8 @@ def _nominal(payload: dict) -> dict:
     """The policy without any disturbance, per condition: the noiseless rollout's cost, success
     and distance, the rate and means over the evaluation rollouts, and the cost's floor."""
     from gps_idg import sampling
-    from gps_idg.algorithms.gps import _metrics, total_costs
+    from gps_idg.loop.expansion import total_costs
+    from gps_idg.loop.metrics import _metrics
 
     with _frozen_policy(payload) as (envs, cost_fns, act, _):
         s = sampling.sample_noiseless(envs, act)
@@ -785,7 +783,7 @@ def plot_robustness(rows: list[dict], nominal_cost: float, star: Censored | floa
 
 def _jsonable(value: Any) -> Any:
     """Plain Python values for results.json; non-finite numbers become None."""
-    from gps_idg.algorithms.gps import _jsonable as plain
+    from gps_idg.loop.metrics import _jsonable as plain
 
     return plain(value)
 
@@ -803,7 +801,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
         policy_state = {k: v.clone() for k, v in gps.policy.state_dict().items()}
     else:
         raise ValueError("robustness needs a network policy: an mdgps stage or robustness.policy_checkpoint")
-    from gps_idg.policies.neural import PolicyNetConfig
+    from gps_idg.policies.neural_config import PolicyNetConfig
 
     policy_config = config.gps.policy if config.gps is not None else PolicyNetConfig()
     base = {"name": config.name, "task": task, "adversary": rob.adversary, "seed": config.seed,

@@ -51,11 +51,10 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
-from gps_idg.algorithms.costs import TrajectoryCost
-from gps_idg.algorithms.idg import GameResult, game_backward
-from gps_idg.algorithms.lqr import LQRResult, lqr_backward
+from gps_idg.maths.costs import TrajectoryCost
+from gps_idg.maths.idg import GameResult, game_backward
+from gps_idg.maths.lqr import LQRResult, lqr_backward
 from gps_idg.errors import require
 
 __all__ = [
@@ -144,6 +143,8 @@ def initial_disturbance(
     """
     w = rng.standard_normal((T, dV))
     if smooth > 0:
+        from scipy.ndimage import gaussian_filter1d  # scipy: imported where it runs
+
         w = gaussian_filter1d(w, smooth, axis=0, mode="nearest")
         w = w / np.maximum(w.std(axis=0, keepdims=True), 1e-12)
     return np.sqrt(variance) * w

@@ -198,11 +198,6 @@ class Monitor:
         if self._writer is not None:
             self._writer.add_text(tag, text, step)
 
-    def figure(self, tag: str, figure: Any, step: int = 0) -> None:
-        _check_media(tag)
-        if self._writer is not None:
-            self._writer.add_figure(tag, figure, step, close=False)
-
     def image(self, tag: str, image: np.ndarray, step: int = 0) -> None:
         """An RGB uint8 image [H, W, 3]."""
         _check_media(tag)

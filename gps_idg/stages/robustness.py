@@ -901,7 +901,10 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
     fig = plot_robustness(rows, nominal_cost, star, title=config.name, cost_double=cost_double,
                           tradeoff=tradeoff, nominal_success_rate=accept.nominal_success_rate,
                           cost_factor=rob.cost_factor if rob.acceptance == "relative" else None, note=note)
-    fig.savefig(run_dir / "robustness.png", dpi=120)
+    from gps_idg.media import save_figure
+
+    # drawn once, for the file and the TensorBoard image
+    save_figure(fig, run_dir / "robustness.png", monitor, "robustness/chart", dpi=120)
     if monitor is not None:
         for i, r in enumerate(rows):
             scalars = {
@@ -920,11 +923,7 @@ def run_sweep(config: Any, gps: Any, run_dir: Path, monitor: Any, resume: bool, 
                     f"adversary_{label}/objective": _mean(h["sample_objective"]),
                     f"adversary_{label}/policy_cost": _mean(h["sample_policy_cost"])}.items()
                     if math.isfinite(v)}, j)
-        monitor.figure("robustness/chart", fig)
         monitor.flush()
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     largest = rows[-1]
     nominal_nonfinite = [k for k, v in nominal.items() if not np.all(np.isfinite(np.asarray(v, dtype=float)))]
     return _jsonable({

@@ -96,7 +96,7 @@ TAGS: dict[str, str] = {
 
 
 MEDIA_TAGS: dict[str, str] = {
-    # Figures (IMAGES tab), written with `Monitor.figure`.
+    # Figures (IMAGES tab), written with `Monitor.png` (via `media.save_figure`).
     "gps/learning_curve": "the GPS stage's learning curve (learning_curve.png): sample and noiseless-policy cost, final distances, per iteration (step: iterations done)",
     "robustness/chart": "the robustness chart of the gamma sweep (robustness.png)",
     "trajopt/trajectories_goal_{m}": "iLQG / iDG trajectories to goal m (trajopt stage)",
@@ -105,7 +105,7 @@ MEDIA_TAGS: dict[str, str] = {
     "gps/video": "noiseless rollout of the policy (traj_opt: local controller) on the first training condition, every gps.video_every iterations and after the last (step: iteration)",
     "trajopt/video_{g}": "rollout video of trajopt run g",
 }
-"""Figure and video tags (`Monitor.figure`, `Monitor.image`, `Monitor.video` refuse others)."""
+"""Figure and video tags (`Monitor.png`, `Monitor.image`, `Monitor.video` refuse others)."""
 
 
 def _pattern(template: str) -> re.Pattern:

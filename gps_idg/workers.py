@@ -87,7 +87,12 @@ def _serve(conn: Any, parent: int, fn: Callable[[Any], Any]) -> None:
             item = pickle.loads(conn.recv_bytes())
         except (EOFError, OSError):
             return
-        if item is None:  # stop: skip the interpreter's teardown (torch's takes a while)
+        if item is None:  # stop: skip the interpreter's teardown (torch's takes a while), but
+            # run multiprocessing's finalizers, which release the process's named semaphores
+            # (tqdm's lock is one): skipped, the resource tracker warns of leaked semaphores
+            from multiprocessing import util
+
+            util._exit_function()
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(0)

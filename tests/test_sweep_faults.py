@@ -282,3 +282,35 @@ def test_worker_pool_reports_each_task():
             (1, "the worker process exited with code 7 without a result")]
     with workers.InProcess(int) as inline:
         assert [o.status for _, o in inline.map(["4", "y"])] == ["ok", "error"]
+
+
+POOL_SCRIPT = '''
+from gps_idg.workers import Pool
+
+
+def task(x):
+    from tqdm.auto import tqdm  # tqdm's lock is a named semaphore of the worker process
+
+    tqdm.get_lock()
+    return 2 * x
+
+
+if __name__ == "__main__":
+    with Pool(task, 2) as pool:
+        print(sorted(o.value for _, o in pool.map([1, 2, 3])))
+'''
+
+
+def test_stopped_workers_leave_no_semaphore_behind(tmp_path):
+    """Workers stop without the interpreter's teardown but with multiprocessing's finalizers: the
+    resource tracker finds nothing of theirs to clean up (it warns of leaked semaphores otherwise)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[2, 4, 6]"
+    assert "leaked" not in proc.stderr, proc.stderr

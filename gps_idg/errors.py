@@ -10,12 +10,18 @@ here, so they stay free of the loader (`gps_idg.config` re-exports both names).
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "require", "check", "one_line"]
+__all__ = ["ConfigError", "require", "check", "one_line", "describe_error"]
 
 
 def one_line(text: object) -> str:
     """`text` as one line: its lines joined by spaces, surrounding blanks dropped."""
     return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+def describe_error(err: BaseException, limit: int | None = None) -> str:
+    """An exception as one line, `Type: message` (cut to `limit` characters, ending in "...")."""
+    text = one_line(f"{type(err).__name__}: {err}")
+    return text if limit is None or len(text) <= limit else text[: limit - 3] + "..."
 
 
 class ConfigError(ValueError):

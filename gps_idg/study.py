@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from gps_idg.config import ConfigError
+from gps_idg.errors import describe_error
 
 __all__ = ["main", "parse_seeds", "run_one", "RunTask", "collect", "aggregate", "write_outputs",
            "CSV_COLUMNS", "METRICS"]
@@ -164,12 +165,6 @@ def read_status(run_dir: Path) -> dict:
         return {}
 
 
-def one_line(err: BaseException) -> str:
-    """`Type: message` on one line (at most 400 characters)."""
-    text = " ".join(f"{type(err).__name__}: {err}".split())
-    return text if len(text) <= 400 else text[:397] + "..."
-
-
 _LIMITS: Any = None
 
 
@@ -224,7 +219,7 @@ def run_one(task: RunTask) -> dict:
             status = {"status": "done"}
         except Exception as err:  # a failing run is recorded; the study goes on
             traceback.print_exc()
-            status = {"status": "failed", "error": one_line(err)}
+            status = {"status": "failed", "error": describe_error(err, 400)}
     status["wall_time_s"] = time.perf_counter() - tic
     write_status(run_dir, status)
     return status
@@ -399,7 +394,7 @@ def _stage(task: RunTask) -> str | None:
 
 
 def _failed_status(task: RunTask, err: BaseException | str) -> dict:
-    status = {"status": "failed", "error": err if isinstance(err, str) else one_line(err)}
+    status = {"status": "failed", "error": err if isinstance(err, str) else describe_error(err, 400)}
     write_status(Path(task.run_dir), status)
     return status
 

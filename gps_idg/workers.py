@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Any, Callable, Iterator, Sequence
 
+from gps_idg.errors import describe_error
+
 __all__ = ["die_with_parent", "init_worker", "Outcome", "Pool", "InProcess", "executor"]
 
 
@@ -52,12 +54,6 @@ def init_worker(parent: int) -> None:
         os.environ[var] = "1"
     os.environ.setdefault("MUJOCO_GL", "egl")
     die_with_parent(parent)
-
-
-def one_line(err: BaseException) -> str:
-    """`Type: message` on one line (at most 400 characters)."""
-    text = " ".join(f"{type(err).__name__}: {err}".split())
-    return text if len(text) <= 400 else text[:397] + "..."
 
 
 @dataclass(frozen=True)
@@ -101,7 +97,7 @@ def _serve(conn: Any, parent: int, fn: Callable[[Any], Any]) -> None:
             outcome = Outcome("ok", fn(payload))
             data = pickle.dumps((index, outcome), protocol=pickle.HIGHEST_PROTOCOL)
         except Exception as err:  # the task failed (or its result does not pickle): report it
-            outcome = Outcome("error", error=one_line(err), traceback=traceback.format_exc())
+            outcome = Outcome("error", error=describe_error(err, 400), traceback=traceback.format_exc())
             data = pickle.dumps((index, outcome), protocol=pickle.HIGHEST_PROTOCOL)
         conn.send_bytes(data)
 
@@ -252,7 +248,7 @@ class InProcess:
             try:
                 outcome = Outcome("ok", self.fn(payload))
             except Exception as err:
-                outcome = Outcome("error", error=one_line(err), traceback=traceback.format_exc())
+                outcome = Outcome("error", error=describe_error(err, 400), traceback=traceback.format_exc())
             yield i, outcome
 
 

@@ -345,3 +345,12 @@ def test_a_failed_checkpoint_write_is_the_systems_error_naming_the_file(tmp_path
 
     assert proc.stdout.split(maxsplit=2)[:2] == [str(errno.EFBIG), str(path)], proc.stdout
     assert not path.exists() and not checkpoint.stale_temporaries(tmp_path)
+
+
+def test_describe_error_is_one_line_and_cut_to_its_limit():
+    from gps_idg.errors import describe_error
+
+    err = ValueError("first line\n   second line  ")
+    assert describe_error(err) == "ValueError: first line second line"
+    long = describe_error(RuntimeError("x" * 1000), 400)
+    assert len(long) == 400 and long.startswith("RuntimeError: xxx") and long.endswith("...")

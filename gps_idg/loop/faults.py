@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from gps_idg import sampling
+from gps_idg.errors import describe_error, one_line
 from gps_idg.loop.configs import GuardConfig
 
 __all__ = ["NoConditionLeftError", "sample_faults", "diverged"]
@@ -30,7 +31,7 @@ class NoConditionLeftError(RuntimeError):
 
     def __init__(self, iteration: int, failures: Sequence[str]):
         self.iteration = int(iteration)
-        self.failures = [_one_line(f) for f in failures]
+        self.failures = [one_line(f) for f in failures]
         detail = "; ".join(f"condition {m}: {f or 'failed'}" for m, f in enumerate(self.failures))
         super().__init__(f"GPS iteration {self.iteration}: no condition can go on ({detail})")
 
@@ -38,13 +39,9 @@ class NoConditionLeftError(RuntimeError):
         return (type(self), (self.iteration, self.failures))
 
 
-def _one_line(text: object) -> str:
-    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
-
-
 def _describe(err: BaseException) -> str:
     """An exception as one line: its type and message."""
-    return _one_line(f"{type(err).__name__}: {err}")
+    return describe_error(err)
 
 
 def _fatal(err: BaseException) -> bool:

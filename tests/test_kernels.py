@@ -201,3 +201,35 @@ def test_asymmetric_cost_is_solved_by_its_symmetric_part(B):
         sym = solve(Cm, backend="numpy")
         for backend in ("compiled", "numpy"):
             assert_same(solve(Ca, backend=backend), sym, fields)  # Qtt, dV, Vc included
+
+
+@pytest.mark.parametrize("game", [False, True])
+def test_read_only_and_writable_inputs_share_one_compilation(game):
+    """numba compiles per argument type, and a read-only array (np.broadcast_to, a frozen
+    result) is another type than a writable one: the kernels get read-only views of their
+    inputs, so both kinds of caller run the same compiled kernel (one compilation, not two, on
+    a fresh install) and get the same numbers."""
+    rng = np.random.default_rng(7)
+    dX, dU = 5, 3
+    Fm, fv, Cm, cv = random_problem(rng, (2,), 6, dX, dU + (2 if game else 0), game_dU=dU if game else None)
+    frozen = []
+    for a in (Fm, fv, Cm, cv):
+        b = a.copy()
+        b.flags.writeable = False
+        frozen.append(b)
+
+    B = Fm.shape[0]
+    assert not kernels.use_lanes(B, dX)  # the row kernels (the ones the peg runs use)
+    terminal = (np.zeros((B, dX, dX)), np.zeros((B, dX)))
+
+    def solve(*args):
+        if game:
+            return kernels.game_pass(*args, dU, 0.0, 0.0, *terminal)
+        return kernels.lqr_pass(*args, 0.0, *terminal)
+
+    a, b = solve(Fm, fv, Cm, cv), solve(*frozen)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    kernel = kernels._game_rows if game else kernels._lqr_rows
+    assert len(kernel.signatures) == 1, kernel.signatures
+    assert all(t.mutable is False for t in kernel.signatures[0][:4])

@@ -32,9 +32,13 @@ as numpy calls it lets a NaN pivot through). A cost Hessian enters through its s
 the kernels form the lower triangle of (Cm + Cm') / 2 as they read Cm (for a symmetric Cm that
 is Cm itself, bit for bit), so no symmetrised copy of the inputs is made.
 
-Each kernel compiles on first use (a few seconds) and is cached on disk (numba ``cache=True``,
-in ``__pycache__`` or, where that is not writable, numba's user cache directory); later
-processes load it in well under a second.
+Each kernel compiles on first use and is cached on disk (numba ``cache=True``, in
+``__pycache__`` or, where that is not writable, numba's user cache directory); later processes
+load it in well under a second. The inputs always reach a kernel as read-only views
+(``_readonly``), so a kernel compiles once, whatever its callers pass (numba types read-only and
+writable arrays apart, and both kinds of caller exist). ``benchmarks/bench_compile.py`` measures
+what a clean cache costs a CI-sized run: 8.0 s for peg_robust (the LQR kernel; 15.8 s when read-
+only and writable inputs compiled it twice), 16.8 s for peg_robust_idg (the game kernel too).
 """
 
 from __future__ import annotations
@@ -910,10 +914,22 @@ class GamePass(tuple):
     Q, solved the regularised solve (``_game_lanes``)."""
 
 
+def _readonly(a) -> np.ndarray:
+    """A C-contiguous float64 read-only view of `a` (a copy only where `a` is not such already).
+
+    numba compiles a kernel once per argument type, and a read-only array is another type than a
+    writable one: callers pass both (np.broadcast_to and frozen results are read-only), which
+    compiled every kernel twice (about 8 s each on a fresh install). The kernels never write
+    their inputs, so they are always given read-only views: one compilation per kernel."""
+    view = np.ascontiguousarray(a, dtype=float).view()
+    view.flags.writeable = False
+    return view
+
+
 def _prepare(Fm, fv, Cm, cv, Vxx_T, Vx_T):
     """Layout, input arrays and value arrays (terminal value filled) for either family."""
     B, T, dX, n = Fm.shape
-    inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in (Fm, fv, Cm, cv))
+    inputs = tuple(_readonly(a) for a in (Fm, fv, Cm, cv))
     if use_lanes(B, dX):
         groups, W = _layout(B)
         V = np.empty((groups, T + 1, dX, dX, W))

@@ -1,0 +1,72 @@
+"""What a fresh install pays to compile the numba kernels: CI-sized runs from a clean cache.
+
+Runs a CI-sized experiment (one GPS iteration and a one-gamma sweep, tests/ci_settings.py) twice
+in fresh processes with the same, initially empty `NUMBA_CACHE_DIR`: the first run compiles
+every kernel it uses, the second loads them from the cache. The difference is the compile cost
+a first run pays (issue target: at most 10 s on a quiet machine), printed in wall and CPU time
+(children's rusage) for the main job's kind of run (`peg_robust`: LQR kernels) and for robust GPS
+(`peg_robust_idg`: the game kernels as well).
+
+    python benchmarks/bench_compile.py [--only peg_robust]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from ci_settings import CI_GPS, CI_SWEEP, sets  # noqa: E402
+
+SMALL = {**CI_GPS, **CI_SWEEP, "gps.iterations": 1, "robustness.gammas": (1.0,)}
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed_run(experiment: str, cache: Path, out: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of one CI-sized `gps_idg.run` in a fresh process using `cache`."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "gps_idg.run", str(ROOT / "experiments" / experiment), "--quiet",
+           "--workers", "1", "--logdir", str(out), *sets(SMALL)]
+    cpu, tic = _children_cpu(), time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - tic, _children_cpu() - cpu
+    if proc.returncode != 0:
+        raise SystemExit(f"{experiment} failed: {proc.stderr.strip().splitlines()[-1:]}")
+    return wall, cpu
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--only", nargs="+", default=["peg_robust", "peg_robust_idg"])
+    args = parser.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench_compile_"))
+    try:
+        print(f"cores: {os.cpu_count()}   load average before: {os.getloadavg()[0]:.2f}")
+        print("experiment         cold wall / CPU (s)   warm wall / CPU (s)   compile wall / CPU (s)")
+        for name in args.only:
+            cache = work / f"cache_{name}"
+            cold = timed_run(name, cache, work / f"{name}_cold")
+            warm = timed_run(name, cache, work / f"{name}_warm")
+            print(f"{name:18s} {cold[0]:8.1f} / {cold[1]:5.1f}      {warm[0]:8.1f} / {warm[1]:5.1f}"
+                  f"       {cold[0] - warm[0]:8.1f} / {cold[1] - warm[1]:5.1f}", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

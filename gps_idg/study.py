@@ -63,7 +63,7 @@ CSV_COLUMNS = (
     "first_full_success_iteration", "local_success_rate", "final_best_of_last_three", "rejected_steps",
     "final_cost_mean", "nominal_cost",
     "gamma_star", "gamma_star_censored", "gamma_cost_double", "gamma_cost_double_censored", "tradeoff_area",
-    "error", "wall_time_s",
+    "gammas_not_judged", "error", "wall_time_s",
 )
 """Columns of study.csv. Everything but `wall_time_s` is a function of the configs and seeds."""
 
@@ -545,6 +545,8 @@ def _record(name: str, seed: int, run_dir: Path) -> dict:
     if rob:
         row["nominal_cost"] = rob.get("nominal_cost")
         row["tradeoff_area"] = rob.get("tradeoff_area")
+        if "gammas_not_judged" in rob:  # (older results.json: every gamma was judged or the sweep failed)
+            row["gammas_not_judged"] = len(rob["gammas_not_judged"])
         for key, legacy in (("gamma_star", True), ("gamma_cost_double", False)):
             value, censoring = censored_value(rob, key, gammas, none_is_right=legacy)
             row[key], row[f"{key}_censored"] = value, censoring

@@ -143,6 +143,7 @@ def test_study_writes_rows_aggregates_and_figures(reference):
         first = final["first_full_success_iteration"]
         assert r["first_full_success_iteration"] == ("" if first is None else str(first))
         assert r["error"] == ""
+        assert r["gammas_not_judged"] == str(len(rob["gammas_not_judged"])) == "0"
 
     stats = json.loads((out / "study.json").read_text())
     assert stats["experiment_names"] == ["peg_robust", "peg_robust_idg", *BAD]

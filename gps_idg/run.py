@@ -344,9 +344,10 @@ def _experiment_in(argv: list[str]) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if ("-h" in argv or "--help" in argv) and _experiment_in(argv):
+    experiment = _experiment_in(argv) if ("-h" in argv or "--help" in argv) else None
+    if experiment:
         try:
-            text = field_help(_experiment_in(argv))
+            text = field_help(experiment)
         except ConfigError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2

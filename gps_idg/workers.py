@@ -3,8 +3,8 @@ failure.
 
 `die_with_parent(parent)` arms Linux's PR_SET_PDEATHSIG in a spawned worker, so a parent killed
 with SIGKILL takes its workers with it (and, once they are gone, multiprocessing's resource
-tracker, which exits when the last process holding its pipe does). `init_worker` is the whole
-initializer of a study's local worker (one BLAS thread, headless rendering, die with the study).
+tracker, which exits when the last process holding its pipe does); every `Pool` worker arms it
+first thing.
 
 `Pool` runs a picklable function over payloads in long-lived spawn workers and reports each
 task's `Outcome` separately: a result, the exception the task raised, or the death of the worker
@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from gps_idg.errors import describe_error
 
-__all__ = ["die_with_parent", "init_worker", "Outcome", "Pool", "InProcess", "executor"]
+__all__ = ["die_with_parent", "Outcome", "Pool", "InProcess", "executor"]
 
 
 def die_with_parent(parent: int) -> None:
@@ -45,15 +45,6 @@ def die_with_parent(parent: int) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before the signal was armed
         os._exit(1)
-
-
-def init_worker(parent: int) -> None:
-    """A study's local worker: one BLAS / OpenMP thread, headless rendering, and death with the
-    study (`die_with_parent`)."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    die_with_parent(parent)
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import pytest
 from gps_idg import study
 from gps_idg.monitor import tag_is_documented
 
+from procs import children, alive
 from ci_settings import CI_GPS, CI_SWEEP, sets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,26 +218,6 @@ def test_runs_log_their_hyperparameters(reference):
     assert event.value == pytest.approx(results["gps"]["final"]["train_success_rate"])
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state not in ("Z", "X")
-
-
 def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
     """SIGKILL the study once its first run has finished and the second has a checkpoint; its
     workers die with it; --resume keeps the first run, resumes the second from its checkpoint,
@@ -252,7 +233,7 @@ def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
             assert proc.poll() is None, "the study ended before it could be killed"
             assert time.monotonic() < deadline, "timed out waiting for the first run"
             time.sleep(0.02)
-        workers = _children(proc.pid)
+        workers = children(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
@@ -260,9 +241,9 @@ def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
             proc.kill()
     assert workers
     deadline = time.monotonic() + 30
-    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not any(_alive(p) for p in workers), "the study's workers outlive it"
+    assert not any(alive(p) for p in workers), "the study's workers outlive it"
     assert study.read_status(second)["status"] == "running", "the second run was interrupted"
     assert not (out / "study.csv").exists()
     done_before = (first / "results.json").stat().st_mtime_ns

@@ -23,6 +23,7 @@ import pytest
 
 from gps_idg import checkpoint, run, workers
 from gps_idg.stages.robustness import FAULT_ENV, plot_robustness
+from procs import children, alive, cmdline
 from ci_settings import CI_GPS, CI_SWEEP, sets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,33 +78,6 @@ def reference(policy, tmp_path_factory) -> Path:
     return out
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            out.append(int(stat.parent.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state not in ("Z", "X")
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
-
-
 def _finished(partial: Path) -> int:
     try:
         return len(checkpoint.load(partial)["results"])
@@ -128,21 +102,21 @@ def test_kill_9_mid_sweep_then_resume(policy, reference, tmp_path, monkeypatch):
             assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read()[-2000:]}"
             assert time.monotonic() < deadline, "timed out waiting for three gammas"
             time.sleep(0.05)
-        children = {p: _cmdline(p) for p in _children(proc.pid)}
+        kids = {p: cmdline(p) for p in children(proc.pid)}
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.stderr.close()
-    spawned = [p for p, cmd in children.items() if "multiprocessing.spawn" in cmd]
-    tracker = [p for p, cmd in children.items() if "resource_tracker" in cmd]
-    assert len(spawned) == 2, children
+    spawned = [p for p, cmd in kids.items() if "multiprocessing.spawn" in cmd]
+    tracker = [p for p, cmd in kids.items() if "resource_tracker" in cmd]
+    assert len(spawned) == 2, kids
     assert tracker, "the spawn context's resource tracker"
     tic = time.monotonic()
-    while any(_alive(p) for p in children) and time.monotonic() < tic + 5:
+    while any(alive(p) for p in kids) and time.monotonic() < tic + 5:
         time.sleep(0.05)
-    survivors = [p for p in children if _alive(p)]
+    survivors = [p for p in kids if alive(p)]
     for p in survivors:  # not left behind when the test fails (the hung worker would sleep an hour)
         os.kill(p, signal.SIGKILL)
     assert not survivors, "the run's workers (or the tracker) outlive it"

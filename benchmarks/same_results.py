@@ -9,6 +9,10 @@ timings.json).
     python benchmarks/same_results.py                       # HEAD against the working tree
     python benchmarks/same_results.py --base HEAD~3 --head HEAD
     python benchmarks/same_results.py --only peg_mdgps youbot_idg
+    python benchmarks/same_results.py --base 4f0dca6 --cache /tmp/same_results_cache
+
+With `--cache DIR` the base's results.json files are kept under DIR/<commit>/ and reused by later
+calls with the same base commit (several checks against one base then run the base once).
 
 A version is a git revision (exported with `git archive`) or `WORKTREE` (this checkout as it is,
 uncommitted changes included). Each run is `python -m gps_idg.run` in its own process with that
@@ -103,7 +107,16 @@ def main() -> int:
     parser.add_argument("--base", default="HEAD", help="the reference version (default HEAD)")
     parser.add_argument("--head", default="WORKTREE", help="the version to check (default WORKTREE)")
     parser.add_argument("--only", nargs="+", default=None, help="these experiments only")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="keep and reuse the base's results under DIR/<commit> (base must be a revision)")
     args = parser.parse_args()
+    cache = None
+    if args.cache is not None:
+        if args.base == "WORKTREE":
+            parser.error("--cache needs a revision as --base, not WORKTREE")
+        sha = subprocess.run(["git", "rev-parse", args.base], cwd=ROOT, check=True, capture_output=True,
+                             text=True).stdout.strip()
+        cache = args.cache / sha
     experiments = args.only or sorted(p.name for p in (ROOT / "experiments").iterdir()
                                       if (p / "config.py").is_file())
     work = Path(tempfile.mkdtemp(prefix="same_results_"))
@@ -116,8 +129,15 @@ def main() -> int:
             outcome = {}
             for label, code in (("base", base), ("head", head)):
                 out = work / "runs" / label / name
+                kept = cache / name / "results.json" if cache is not None and label == "base" else None
+                if kept is not None and kept.is_file():
+                    outcome[label] = (0, "", kept)
+                    continue
                 rc, tail = run(code, name, overrides, out)
                 outcome[label] = (rc, tail, out / "results.json")
+                if kept is not None and rc == 0:
+                    kept.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(out / "results.json", kept)
             (rc_a, tail_a, ra), (rc_b, tail_b, rb) = outcome["base"], outcome["head"]
             if rc_a != 0 or rc_b != 0:
                 failures += 1

@@ -222,7 +222,7 @@ def test_errors_module_is_the_shared_dependency_free_home_of_config_error():
         return names
 
     assert imports(root / "errors.py") <= {"__future__"}
-    for maths in ("costs", "lqr", "idg", "dynamics", "cstep", "game_cstep", "ilqg"):
+    for maths in ("costs", "lqr", "idg", "dynamics", "dual", "cstep", "game_cstep", "ilqg"):
         assert "gps_idg.config" not in imports(root / "maths" / f"{maths}.py"), maths
     err = ConfigError("a.b", "is\nwrong")
     assert str(err) == "a.b: is wrong"

@@ -420,7 +420,7 @@ def test_non_pd_raises_eta_until_pd():
 def test_augmented_cost_matches_the_single_player_one_on_the_xu_block():
     dyn, Cm, cv, ref = lq_game(5)
     eta = np.array([0.3, 2.0, 50.0])
-    fCm, fcv = game_cstep.game_augmented_cost(Cm, cv, ref, eta, max_ent_weight=0.5)
+    fCm, fcv = cstep.kl_augmented_cost(Cm, cv, ref, eta, max_ent_weight=0.5)  # over [x; u; v]
     gCm, gcv = cstep.kl_augmented_cost(Cm[..., :6, :6], cv[..., :6], ref, eta, max_ent_weight=0.5)
     np.testing.assert_allclose(fCm[..., :6, :6], gCm, rtol=1e-12)
     np.testing.assert_allclose(fcv[..., :6], gcv, rtol=1e-12)

@@ -25,9 +25,7 @@ MAX_FUNCTION_LINES = 80  # end_lineno - lineno of a def, its docstring included
 LONG_MODULES = {
     # Still over MAX_MODULE_LINES; each is one concept whose split is a later step of issue 15.
     "maths/costs.py",       # the cost terms and their analytic derivatives
-    "maths/cstep.py",       # the KL-constrained step: dual search, step-size rule
     "maths/dynamics.py",    # NIW prior, GMM prior, per-step MAP fit, DynamicsModel
-    "maths/game_cstep.py",  # the KL-constrained game step and its dual search
     "maths/ilqg.py",        # iLQG and iDG with their regularisation schedules
     "maths/kernels.py",     # the numba kernels of the LQR and game backward passes
     "maths/lqr.py",         # TV-LQR backward / forward passes, KL between LG distributions
@@ -36,8 +34,6 @@ LONG_MODULES = {
 LONG_FUNCTIONS = {
     # Still over MAX_FUNCTION_LINES (module path under gps_idg/, qualified name).
     ("loop/gps.py", "GPS._iteration"),
-    ("maths/cstep.py", "kl_constrained_step"),
-    ("maths/game_cstep.py", "kl_constrained_game_step"),
     ("maths/idg.py", "game_backward"),
     ("maths/ilqg.py", "_optimise"),
     ("maths/kernels.py", "_game_lanes"),

@@ -16,8 +16,9 @@ Lagrange multiplier eta the Lagrangian, divided by eta, is an LQR problem with t
 (K, k, P = inv(pol_covar) of pbar; this is -log pbar(u|x) up to a constant), and the
 maximum-entropy solution: the LQR gains of the augmented cost and pol_covar = inv(Q~_uu). The dual
 search moves eta until the KL of the new trajectory distribution to pbar, under the new
-controller's own marginals (``lqr.forward_gaussian``, ``lqr.traj_kl``), is within 10% of epsilon.
-docs/gps.md gives the derivation and the rules as implemented.
+controller's own marginals (``lqr.forward_gaussian``, ``lqr.traj_kl``), is within 10% of epsilon
+(``dual.dual_search``). The game step shares the search, the problem relative to the reference
+(``kl_problem``) and its augmented cost. docs/gps.md gives the derivation and the rules.
 
 Notation: batch axes ``...`` (usually [M] conditions); T steps; dX, dU; dXU = dX + dU.
 This module is pure numpy: arrays in, frozen dataclasses out.
@@ -30,16 +31,18 @@ from typing import Any, Literal
 
 import numpy as np
 
-from gps_idg.maths import lqr
+from gps_idg.maths import dual, lqr
 from gps_idg.errors import require
+from gps_idg.maths.dual import NonPositiveDefiniteError
 from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 
 __all__ = [
     "CStepConfig",
     "CStepResult",
-    "ConditionStepError",
     "NonPositiveDefiniteError",
     "StepSizeConfig",
+    "KLProblem",
+    "kl_problem",
     "kl_epsilon",
     "kl_augmented_cost",
     "kl_constrained_step",
@@ -105,33 +108,6 @@ class CStepResult:
     """[..., T, dXU, dXU] state-action covariances of the new controller under the fitted dynamics."""
 
 
-class ConditionStepError(ValueError):
-    """A C-step that failed for one condition (flat batch index) at an eta; picklable across
-    worker processes. Subclasses say what failed in `describe`."""
-
-    def __init__(self, condition: int, eta: float):
-        self.condition = condition
-        self.eta = eta
-        super().__init__(self.describe(condition, eta))
-
-    @staticmethod
-    def describe(condition: int, eta: float) -> str:
-        return f"C-step failed for condition {condition} at eta = {eta:.3g}"
-
-    def __reduce__(self):
-        return (type(self), (self.condition, self.eta))
-
-
-class NonPositiveDefiniteError(ConditionStepError):
-    """Q~_uu stayed non positive definite for every eta up to the bound."""
-
-    @staticmethod
-    def describe(condition: int, eta: float) -> str:
-        return (f"C-step: Q_uu is not positive definite for condition {condition} even at "
-                f"eta = {eta:.3g} (the bound max_eta is reached); check that the fitted dynamics "
-                "and the cost are reasonably well conditioned")
-
-
 @dataclass(frozen=True)
 class StepSizeConfig:
     """The step-size rule on predicted versus actual improvement (GPS's ``_set_new_mult``)."""
@@ -187,47 +163,65 @@ def _kl_terms(K: np.ndarray, k: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, 
     return PKLm, PKLv
 
 
+def _augment(Cm: np.ndarray, cv: np.ndarray, eta: np.ndarray, omega: float, PKLm: np.ndarray,
+             PKLv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """((Cm, cv) + eta (PKLm, PKLv)) / (eta + omega) for eta [...]; PKLv None: no linear KL term."""
+    e = np.asarray(eta, dtype=np.float64)[..., None, None, None]
+    fCm = (Cm + e * PKLm) / (e + omega)
+    fcv = (cv if PKLv is None else cv + e[..., 0] * PKLv) / (e[..., 0] + omega)
+    return fCm, fcv
+
+
 def kl_augmented_cost(
-    Cm: np.ndarray, cv: np.ndarray, reference: Any, eta: np.ndarray, max_ent_weight: float = 0.0
+    Cm: np.ndarray, cv: np.ndarray, reference: Any, eta: np.ndarray | float, max_ent_weight: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The C-step cost for a given eta: ((Cm, cv) + eta (PKLm, PKLv)) / (eta + omega).
+    """The C-step cost at eta in absolute coordinates: ((Cm, cv) + eta (PKLm, PKLv)) / (eta + omega).
+
+    PKLm, PKLv (``_kl_terms``) sit on the [x; u] block of z; a game's z = [x; u; v] has zeros on
+    every v row and column (the whole cost is divided, the adversary's penalty included). The
+    steps themselves use the same cost relative to the reference (``KLProblem.augmented_cost``).
 
     Args:
-        Cm, cv: quadratic cost [..., T, dXU, dXU], [..., T, dXU].
+        Cm, cv: quadratic cost [..., T, dZ, dZ], [..., T, dZ], dZ >= dX + dU.
         reference: pbar, an object with K [..., T, dU, dX], k, and inv_pol_covar or pol_covar.
-        eta: [...] Lagrange multipliers.
+        eta: [...] (or scalar) Lagrange multipliers.
         max_ent_weight: omega.
 
     Returns:
-        (fCm [..., T, dXU, dXU], fcv [..., T, dXU]).
+        (fCm [..., T, dZ, dZ], fcv [..., T, dZ]).
     """
+    Cm = np.asarray(Cm, dtype=np.float64)
+    cv = np.asarray(cv, dtype=np.float64)
     K, k, P = _controller_arrays(reference)
-    PKLm, PKLv = _kl_terms(K, k, P)
-    eta = np.asarray(eta, dtype=np.float64)
-    denom = eta + max_ent_weight
-    fCm = (Cm + eta[..., None, None, None] * PKLm) / denom[..., None, None, None]
-    fcv = (cv + eta[..., None, None] * PKLv) / denom[..., None, None]
-    return fCm, fcv
+    PKLm_xu, PKLv_xu = _kl_terms(K, k, P)
+    dXU = PKLm_xu.shape[-1]
+    PKLm = np.zeros(np.broadcast_shapes(PKLm_xu.shape[:-2], Cm.shape[:-2]) + Cm.shape[-2:])
+    PKLm[..., :dXU, :dXU] = PKLm_xu
+    PKLv = np.zeros(PKLm.shape[:-1])
+    PKLv[..., :dXU] = PKLv_xu
+    return _augment(Cm, cv, eta, max_ent_weight, PKLm, PKLv)
 
 
 def _relative_coordinates(
     K: np.ndarray, k: np.ndarray, Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Dynamics and cost in the coordinates [x; du] with u = K x + k + du (the reference's action).
+    """Dynamics and cost in the coordinates [x; du; v] with u = K x + k + du (the reference's action).
 
-    With z = [x; u] = Tm [x; du] + c0, Tm = [[I, 0], [K, I]], c0 = [0; k]:
-    Fm' = Fm Tm, fv' = fv + Fm c0, Cm' = Tm' Cm Tm, cv' = Tm' (cv + Cm c0). In these coordinates
-    -log pbar(u|x) is 0.5 du' P du: the KL term has no x block, so the backward pass never
-    subtracts the large, nearly equal x-blocks K'PK of a confident reference (which at large eta
-    cancel to round-off and can break positive definiteness further back in time).
+    z = [x; u] (or a game's [x; u; v], v carried along unchanged) = Tm [x; du; v] + c0,
+    Tm = [[I, 0, 0], [K, I, 0], [0, 0, I]], c0 = [0; k; 0]: Fm' = Fm Tm, fv' = fv + Fm c0,
+    Cm' = Tm' Cm Tm, cv' = Tm' (cv + Cm c0) (Cm symmetric). Here -log pbar(u|x) is 0.5 du' P du,
+    with no x block and no linear term, so the backward pass never subtracts the large, nearly
+    equal x blocks K'PK of a confident reference (at large eta round-off that can break positive
+    definiteness further back in time). The (du, v) blocks of every Q are the (u, v) blocks of
+    absolute coordinates, and the value is the same function of x (up to dropped constants).
     """
     dU, dX = K.shape[-2:]
-    dXU = dX + dU
-    Tm = np.zeros(K.shape[:-2] + (dXU, dXU))
-    Tm[..., :dX, :dX] = np.eye(dX)
-    Tm[..., dX:, dX:] = np.eye(dU)
-    Tm[..., dX:, :dX] = K
-    c0 = np.concatenate([np.zeros(k.shape[:-1] + (dX,)), k], axis=-1)
+    dZ = Fm.shape[-1]
+    Tm = np.zeros(K.shape[:-2] + (dZ, dZ))
+    Tm[..., np.arange(dZ), np.arange(dZ)] = 1.0
+    Tm[..., dX:dX + dU, :dX] = K
+    c0 = np.zeros(k.shape[:-1] + (dZ,))
+    c0[..., dX:dX + dU] = k
     Fm_r, fv_r, Cm_r, cv_r, _ = affine_substitution(Tm, c0, Fm, fv, Cm, cv)
     return Fm_r, fv_r, lqr.sym(Cm_r), cv_r
 
@@ -254,6 +248,132 @@ def _precision_to_covar(chol_prec: np.ndarray) -> np.ndarray:
     return lqr.sym(np.swapaxes(linv, -1, -2) @ linv)
 
 
+# ---------------------------------------------------------------------- the problem of a step
+@dataclass(frozen=True, eq=False)
+class KLProblem:
+    """Flattened inputs [B, ...] of one KL-constrained step and the sizes (``kl_problem``).
+
+    z = [x; u] for the single-player step (dV = 0), [x; u; v] for the game; dZ = dX + dU + dV.
+    Fm, fv, dyn_covar, x0mu, x0sigma, Cm, cv are in absolute coordinates (Cm symmetrised);
+    Fm_r, fv_r, Cm_r, cv_r the same problem in the coordinates [x; du; v] relative to the
+    reference (``_relative_coordinates``), where the KL term is PKLm_r = Pr on the du block.
+    """
+
+    Fm: np.ndarray
+    fv: np.ndarray
+    dyn_covar: np.ndarray
+    x0mu: np.ndarray
+    x0sigma: np.ndarray
+    Cm: np.ndarray
+    cv: np.ndarray
+    Kr: np.ndarray
+    kr: np.ndarray
+    Pr: np.ndarray
+    Fm_r: np.ndarray
+    fv_r: np.ndarray
+    Cm_r: np.ndarray
+    cv_r: np.ndarray
+    PKLm_r: np.ndarray
+    lead: tuple[int, ...]
+    T: int
+    dX: int
+    dU: int
+    dV: int
+    size: int  # B
+
+    def per_entry(self, a: Any) -> np.ndarray:
+        """A per-entry value ([...] or scalar) as a fresh float64 array [B]."""
+        return np.broadcast_to(np.asarray(a, dtype=np.float64), self.lead).reshape(self.size).copy()
+
+    def unflat(self, a: np.ndarray) -> np.ndarray:
+        """[B, ...] back to the batch axes [..., ...] of the inputs."""
+        return a.reshape(self.lead + a.shape[1:])
+
+    def augmented_cost(self, idx: np.ndarray, eta: np.ndarray, omega: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The augmented cost of entries idx [b] at eta [b] relative to the reference:
+        (Cm_r + eta PKLm_r) / (eta + omega), cv_r / (eta + omega) (the KL term has no linear part)."""
+        return _augment(self.Cm_r[idx], self.cv_r[idx], eta, omega, self.PKLm_r[idx])
+
+
+def kl_problem(dynamics: Any, Cm: np.ndarray, cv: np.ndarray, reference: Any,
+               game: bool = False) -> KLProblem:
+    """A step's inputs (as in ``kl_constrained_step``; with ``game``, z = [x; u; v], dU from the
+    reference, dV >= 1) checked, broadcast to the batch, flattened and made relative.
+
+    Raises ValueError on inconsistent shapes, no v input (game), non-finite dynamics or cost
+    (naming the array and the condition)."""
+    Fm = np.asarray(dynamics.Fm, dtype=np.float64)
+    lead, (T, dX, dZ) = Fm.shape[:-3], Fm.shape[-3:]
+    Kr, kr, Pr = _controller_arrays(reference)
+    dU = Kr.shape[-2] if game else dZ - dX
+    dV = dZ - dX - dU
+    if game and dV < 1:
+        raise ValueError(f"Fm [..., T, dX, dX+dU+dV] = {Fm.shape} leaves no v input for dU = {dU}")
+    if Kr.shape != lead + (T, dU, dX):
+        raise ValueError(f"reference K must be {lead + (T, dU, dX)}, got {Kr.shape}")
+    Cm = np.asarray(Cm, dtype=np.float64)
+    cv = np.asarray(cv, dtype=np.float64)
+    if Cm.shape != lead + (T, dZ, dZ) or cv.shape != lead + (T, dZ):
+        raise ValueError(f"Cm, cv must be {lead + (T, dZ, dZ)}, {lead + (T, dZ)}; got {Cm.shape}, {cv.shape}")
+    B = int(np.prod(lead, dtype=int))
+
+    def flat(a: Any, tail: tuple[int, ...]) -> np.ndarray:
+        return np.broadcast_to(np.asarray(a, dtype=np.float64), lead + tail).reshape((B,) + tail)
+
+    arrays = {
+        "Fm": flat(Fm, (T, dX, dZ)),
+        "fv": flat(dynamics.fv, (T, dX)),
+        "dyn_covar": flat(dynamics.dyn_covar, (T, dX, dX)),
+        "x0mu": flat(dynamics.x0mu, (dX,)),
+        "x0sigma": flat(dynamics.x0sigma, (dX, dX)),
+        "Cm": flat(lqr.sym(Cm), (T, dZ, dZ)),  # only sym(Cm) is the cost
+        "cv": flat(cv, (T, dZ)),
+    }
+    for name, a in arrays.items():
+        bad = ~np.isfinite(a.reshape(B, -1)).all(axis=1)
+        if bad.any():
+            raise ValueError(f"{'game C-step' if game else 'C-step'}: {name} is not finite for "
+                             f"condition {int(np.flatnonzero(bad)[0])}")
+    Kr, kr, Pr = flat(Kr, (T, dU, dX)), flat(kr, (T, dU)), flat(Pr, (T, dU, dU))
+    Fm_r, fv_r, Cm_r, cv_r = _relative_coordinates(Kr, kr, arrays["Fm"], arrays["fv"],
+                                                   arrays["Cm"], arrays["cv"])
+    PKLm_r = np.zeros((B, T, dZ, dZ))
+    PKLm_r[..., dX:dX + dU, dX:dX + dU] = Pr
+    return KLProblem(**arrays, Kr=Kr, kr=kr, Pr=Pr, Fm_r=Fm_r, fv_r=fv_r, Cm_r=Cm_r, cv_r=cv_r,
+                     PKLm_r=PKLm_r, lead=lead, T=T, dX=dX, dU=dU, dV=dV, size=B)
+
+
+# ---------------------------------------------------------------------- the single-player step
+class _LQROracle:
+    """The single-player step's passes for ``dual.dual_search``: ``lqr.lqr_backward`` on the
+    augmented cost relative to the reference, and the KL under the new controller's marginals."""
+
+    def __init__(self, p: KLProblem, omega: float):
+        self.p, self.omega = p, omega
+
+    def solve(self, idx: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray, dual.Rows]:
+        """(not PD [b], no v_fail [b], the gains K, k and the Cholesky factor of Q~_uu of the rest)."""
+        p = self.p
+        res = lqr.lqr_backward(p.Fm_r[idx], p.fv_r[idx], *p.augmented_cost(idx, eta, self.omega))
+        ok = res.pd_ok
+        sub = idx[ok]
+        gains = {"K": p.Kr[sub] + res.K[ok], "k": p.kr[sub] + res.k[ok], "chol": res.Quu_chol[ok]}
+        return ~ok, np.zeros(idx.size, dtype=bool), gains
+
+    def evaluate(self, idx: np.ndarray, gains: dual.Rows) -> tuple[np.ndarray, dual.Rows]:
+        """(KL [b], the rows K, k, S = pol_covar, mu, sigma of the new controllers)."""
+        p = self.p
+        K, k, chol = gains["K"], gains["k"], gains["chol"]
+        S = _precision_to_covar(chol)
+        mu, sigma = lqr.forward_gaussian(K, k, S, p.Fm[idx], p.fv[idx], p.dyn_covar[idx],
+                                         p.x0mu[idx], p.x0sigma[idx])
+        new = lqr.LinearGaussianGains(K=K, k=k, inv_pol_covar=chol @ np.swapaxes(chol, -1, -2))
+        ref = lqr.LinearGaussianGains(K=p.Kr[idx], k=p.kr[idx], inv_pol_covar=p.Pr[idx])
+        kl = lqr.traj_kl(new, ref, mu, sigma).sum(axis=-1)
+        return kl, {"K": K, "k": k, "S": S, "mu": mu, "sigma": sigma}
+
+
 def kl_constrained_step(
     dynamics: Any,
     Cm: np.ndarray,
@@ -265,21 +385,11 @@ def kl_constrained_step(
 ) -> CStepResult:
     """KL-constrained LQR step with the dual search on eta, vectorised over the batch axes.
 
-    Each batch entry (condition) keeps its own bracket [lo, hi] (initially [min_eta, max_eta])
-    and stops on its own. Per iteration, for the entries still searching:
-
-    1. backward pass (``lqr.lqr_backward``) on the augmented cost at eta; where Q~_uu is not
-       positive definite, eta <- eta_start + delta with delta = del0, 2 del0, 4 del0, ... until it
-       is (``NonPositiveDefiniteError`` once eta reaches max_eta);
-    2. new controller K, k, pol_covar = inv(Q~_uu); its marginals under the dynamics
-       (``lqr.forward_gaussian``) and KL = sum_t ``lqr.traj_kl``(new, reference);
-    3. stop when |KL - epsilon| < tolerance * epsilon; accept (``inactive``) when KL < epsilon at
-       min_eta or at an eta that had to be raised for positive definiteness; give up
-       (not converged) when KL > epsilon at max_eta;
-    4. else KL < epsilon (eta too big): hi = eta, eta = max(sqrt(lo hi), 0.1 hi);
-       KL > epsilon (eta too small): lo = eta, eta = min(sqrt(lo hi), 10 lo). So eta moves by
-       10x until the bracket closes, then by geometric bisection; an unbracketed step that would
-       pass min_eta (max_eta) lands on it.
+    Each batch entry (condition) has its own bracket on eta and stops on its own (the rules:
+    ``dual.dual_search``). A pass at eta: ``lqr.lqr_backward`` on the augmented cost relative to
+    the reference (eta raised by del0, 2 del0, ... where Q~_uu is not positive definite), the new
+    controller K, k, pol_covar = inv(Q~_uu), its marginals (``lqr.forward_gaussian``) and
+    KL = sum_t ``lqr.traj_kl``(new, reference).
 
     Args:
         dynamics: object with Fm [..., T, dX, dXU], fv [..., T, dX], dyn_covar [..., T, dX, dX],
@@ -294,154 +404,27 @@ def kl_constrained_step(
         config: dual-search settings.
 
     Returns:
-        CStepResult.
+        CStepResult (eta: the search's last, the next it would try where max_iterations ran out).
 
     Raises:
         NonPositiveDefiniteError: naming the condition (flat batch index) and eta.
         ValueError: on non-finite dynamics or cost (naming the array and the condition), on
             epsilon <= 0, or on inconsistent shapes.
     """
-    Fm = np.asarray(dynamics.Fm, dtype=np.float64)
-    fv = np.asarray(dynamics.fv, dtype=np.float64)
-    dyn_covar = np.asarray(dynamics.dyn_covar, dtype=np.float64)
-    x0mu = np.asarray(dynamics.x0mu, dtype=np.float64)
-    x0sigma = np.asarray(dynamics.x0sigma, dtype=np.float64)
-    lead, (T, dX, dXU) = Fm.shape[:-3], Fm.shape[-3:]
-    dU = dXU - dX
-    B = int(np.prod(lead, dtype=int))
-    Kr, kr, Pr = _controller_arrays(reference)
-    if Kr.shape != lead + (T, dU, dX):
-        raise ValueError(f"reference K must be {lead + (T, dU, dX)}, got {Kr.shape}")
-    Cm = np.asarray(Cm, dtype=np.float64)
-    cv = np.asarray(cv, dtype=np.float64)
-    if Cm.shape != lead + (T, dXU, dXU) or cv.shape != lead + (T, dXU):
-        raise ValueError(
-            f"Cm, cv must be {lead + (T, dXU, dXU)}, {lead + (T, dXU)}; got {Cm.shape}, {cv.shape}"
-        )
-
-    def flat(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
-        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
-
-    Fm, fv, dyn_covar = flat(Fm, (T, dX, dXU)), flat(fv, (T, dX)), flat(dyn_covar, (T, dX, dX))
-    x0mu, x0sigma = flat(x0mu, (dX,)), flat(x0sigma, (dX, dX))
-    Cm, cv = flat(lqr.sym(Cm), (T, dXU, dXU)), flat(cv, (T, dXU))  # only sym(Cm) is the cost
-    Kr, kr, Pr = flat(Kr, (T, dU, dX)), flat(kr, (T, dU)), flat(Pr, (T, dU, dU))
-    for name, a in (("Fm", Fm), ("fv", fv), ("dyn_covar", dyn_covar), ("x0mu", x0mu),
-                    ("x0sigma", x0sigma), ("Cm", Cm), ("cv", cv)):
-        bad = ~np.isfinite(a.reshape(B, -1)).all(axis=1)
-        if bad.any():
-            raise ValueError(f"C-step: {name} is not finite for condition {int(np.flatnonzero(bad)[0])}")
-    # The backward passes run relative to the reference (u = Kr x + kr + du), where the KL term is
-    # 0.5 du' Pr du; the gains are mapped back to absolute coordinates afterwards.
-    Fm_r, fv_r, Cm_r, cv_r = _relative_coordinates(Kr, kr, Fm, fv, Cm, cv)
-    PKLm = np.zeros((B, T, dXU, dXU))
-    PKLm[..., dX:, dX:] = Pr
-    eps = flat(np.asarray(epsilon, dtype=np.float64), ()).copy()
-    if np.any(eps <= 0):
-        raise ValueError(f"epsilon must be positive, got {eps}")
-    eta = np.clip(flat(np.asarray(eta0, dtype=np.float64), ()).copy(), config.min_eta, config.max_eta)
-    omega = config.max_ent_weight
-
-    def backward(idx: np.ndarray, eta_req: np.ndarray):
-        """Backward passes for entries idx at eta_req, raising eta where Q~_uu is not PD."""
-        eta_i = eta_req.copy()
-        delta = np.full(idx.shape, config.del0)
-        raised = np.zeros(idx.shape, dtype=bool)
-        K = np.empty((idx.size, T, dU, dX))
-        k = np.empty((idx.size, T, dU))
-        chol = np.empty((idx.size, T, dU, dU))
-        todo = np.arange(idx.size)
-        while True:
-            sub = idx[todo]
-            e = eta_i[todo][:, None, None, None]
-            fCm = (Cm_r[sub] + e * PKLm[sub]) / (e + omega)
-            fcv = cv_r[sub] / (e[..., 0] + omega)
-            res = lqr.lqr_backward(Fm_r[sub], fv_r[sub], fCm, fcv)
-            ok = res.pd_ok
-            good = todo[ok]
-            K[good] = Kr[idx[good]] + res.K[ok]
-            k[good] = kr[idx[good]] + res.k[ok]
-            chol[good] = res.Quu_chol[ok]
-            todo = todo[~ok]
-            if todo.size == 0:
-                return K, k, chol, eta_i, raised
-            eta_i[todo] = eta_req[todo] + delta[todo]
-            delta[todo] *= 2.0
-            raised[todo] = True
-            over = todo[eta_i[todo] >= config.max_eta]
-            if over.size:
-                raise NonPositiveDefiniteError(int(idx[over[0]]), float(eta_i[over[0]]))
-
-    lo = np.full(B, config.min_eta)
-    hi = np.full(B, config.max_eta)
-    done = np.zeros(B, dtype=bool)
-    converged = np.zeros(B, dtype=bool)
-    inactive = np.zeros(B, dtype=bool)
-    iterations = np.zeros(B, dtype=int)
-    kl = np.full(B, np.nan)
-    K_out = np.empty((B, T, dU, dX))
-    k_out = np.empty((B, T, dU))
-    S_out = np.empty((B, T, dU, dU))
-    mu_out = np.empty((B, T, dXU))
-    sigma_out = np.empty((B, T, dXU, dXU))
-    rtol = 1e-12
-
-    for _ in range(config.max_iterations):
-        idx = np.flatnonzero(~done)
-        if idx.size == 0:
-            break
-        K, k, chol, eta_used, raised = backward(idx, eta[idx])
-        S = _precision_to_covar(chol)
-        mu, sigma = lqr.forward_gaussian(
-            K, k, S, Fm[idx], fv[idx], dyn_covar[idx], x0mu[idx], x0sigma[idx]
-        )
-        new = lqr.LinearGaussianGains(K=K, k=k, inv_pol_covar=chol @ np.swapaxes(chol, -1, -2))
-        ref = lqr.LinearGaussianGains(K=Kr[idx], k=kr[idx], inv_pol_covar=Pr[idx])
-        kl_i = lqr.traj_kl(new, ref, mu, sigma).sum(axis=-1)
-        K_out[idx], k_out[idx], S_out[idx] = K, k, S
-        mu_out[idx], sigma_out[idx] = mu, sigma
-        kl[idx] = kl_i
-        eta[idx] = eta_used
-        iterations[idx] += 1
-
-        con = kl_i - eps[idx]
-        ok = np.abs(con) < config.tolerance * eps[idx]
-        small = con < 0  # eta too big
-        at_min = eta_used <= config.min_eta * (1 + rtol)
-        at_max = eta_used >= config.max_eta * (1 - rtol)
-        inact = ~ok & small & (at_min | raised)
-        stuck = ~ok & ~small & at_max
-        finished = ok | inact | stuck
-        converged[idx[ok | inact]] = True
-        inactive[idx[inact]] = True
-        done[idx[finished]] = True
-
-        lo_i, hi_i = lo[idx], hi[idx]
-        hi_i = np.where(small, eta_used, hi_i)
-        lo_i = np.where(small, lo_i, eta_used)
-        geom = np.sqrt(lo_i * hi_i)
-        down = np.maximum(geom, 0.1 * hi_i)
-        down = np.where((lo_i <= config.min_eta) & (0.1 * hi_i <= config.min_eta), config.min_eta, down)
-        up = np.minimum(geom, 10.0 * lo_i)
-        up = np.where((hi_i >= config.max_eta) & (10.0 * lo_i >= config.max_eta), config.max_eta, up)
-        new_eta = np.where(small, down, up)
-        keep = ~finished
-        lo[idx[keep]], hi[idx[keep]] = lo_i[keep], hi_i[keep]
-        eta[idx[keep]] = new_eta[keep]
-
-    def unflat(a: np.ndarray) -> np.ndarray:
-        return a.reshape(lead + a.shape[1:])
-
+    p = kl_problem(dynamics, Cm, cv, reference)
+    res = dual.dual_search(_LQROracle(p, config.max_ent_weight), p.per_entry(epsilon),
+                           p.per_entry(eta0), config)
+    s = {name: p.unflat(a) for name, a in res.solution.items()}
     return CStepResult(
-        policy=LinearGaussianPolicy(unflat(K_out), unflat(k_out), unflat(S_out)),
-        eta=unflat(eta),
-        kl=unflat(kl),
-        epsilon=unflat(eps),
-        iterations=unflat(iterations),
-        converged=unflat(converged),
-        inactive=unflat(inactive),
-        mu=unflat(mu_out),
-        sigma=unflat(sigma_out),
+        policy=LinearGaussianPolicy(s["K"], s["k"], s["S"]),
+        eta=p.unflat(res.eta),
+        kl=p.unflat(res.kl),
+        epsilon=p.unflat(p.per_entry(epsilon)),
+        iterations=p.unflat(res.iterations),
+        converged=p.unflat(res.converged),
+        inactive=p.unflat(res.inactive),
+        mu=s["mu"],
+        sigma=s["sigma"],
     )
 
 

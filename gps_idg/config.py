@@ -9,8 +9,26 @@ Every config dataclass validates itself in `__post_init__` with `require(...)`, 
 `ConfigError(field, problem)` (both live in the dependency-free `gps_idg.errors`, so the maths
 modules use them without importing this loader; they are re-exported here). The loader prefixes
 the field with its path, so a user sees one line such as `gps.kl_step: must be > 0, got -1.0`.
-Values are checked against the fields' annotations on the way in (`--set`, a saved config.json):
-a float field takes finite numbers only, a section only its own fields.
+
+Values are checked against the fields' annotations on the way in (`--set`, a saved config.json)
+by pydantic: a `TypeAdapter` over each field's annotation, in strict mode (an int field takes no
+2.0 or True, a string no 3) with finite floats only (`allow_inf_nan=False`); a `--set` value is
+validated as the Python value it is (a tuple field takes a tuple), JSON data in pydantic's JSON
+mode (an array is a tuple). Its errors become one `ConfigError` naming the dotted path
+(`task.T: expected an int, got 'abc'`); an annotation pydantic cannot validate is a ConfigError
+too, never a value let through. pydantic is imported on the first validation, not by loading.
+
+Why `--set` over pydantic, not a CLI generated from the dataclasses (tyro): `--set
+dotted.path=literal` is the interface of `gps_idg.run` and `gps_idg.study` (whose study_spec.json
+records the overrides and checks them on `--resume`), of the docs and the tests; generated flags
+(`--gps.kl-step 1.0`) would change all of them and print tyro's multi-line errors, while
+`--help` already lists every field with its docstring (`describe`). Why the loader still walks
+the sections itself: pydantic takes no strict/finite/no-extra config for a standard-library
+dataclass from a TypeAdapter (only from a `__pydantic_config__` on each config class, which
+would tie the light config modules to it), its strict mode refuses a dict for a dataclass, and
+it reports `__post_init__` errors and union members in its own nested form. So sections, their
+unknown and missing fields, a union's section picked by its keys and a section's own
+ConfigError prefixed with its path are this module's; every other value is pydantic's.
 """
 
 from __future__ import annotations
@@ -19,14 +37,13 @@ import ast
 import dataclasses
 import importlib.util
 import json
-import math
 import sys
 import types
 import typing
 from pathlib import Path
 from typing import Any, Iterable
 
-from gps_idg.errors import ConfigError, check, require
+from gps_idg.errors import ConfigError, check, one_line, require
 
 __all__ = [
     "ConfigError",
@@ -92,89 +109,95 @@ def _is_section(annotation: Any) -> bool:
     return isinstance(annotation, type) and dataclasses.is_dataclass(annotation)
 
 
-def _coerce_union(value: Any, args: tuple, field: str) -> Any:
-    options = [a for a in args if a is not type(None)]
-    if value is None:
-        if type(None) in args:
-            return None
-        raise ConfigError(field, "must not be None")
-    if len(options) == 1:  # X | None: X's own error (with its own field, inside a section)
-        return _coerce(value, options[0], field)
-    for arg in options:
-        if _is_section(arg) and isinstance(value, arg):
-            return value
-    sections = [a for a in options if _is_section(a)]
-    if isinstance(value, dict) and sections:
-        # The section whose fields hold every key given; its errors are the user's.
-        fitting = [a for a in sections if set(value) <= {f.name for f in dataclasses.fields(a)}]
-        if fitting:
-            return _coerce(value, fitting[0], field)
-        raise ConfigError(field, f"the keys {sorted(value)} fit none of "
-                                 f"{', '.join(a.__name__ for a in sections)}")
-    errors = []
-    for arg in options:
-        try:
-            return _coerce(value, arg, field)
-        except ConfigError as err:
-            errors.append(err.problem)
-    raise ConfigError(field, "; ".join(errors))
-
-
-def _coerce(value: Any, annotation: Any, field: str) -> Any:
-    """Check `value` against a field's type annotation, converting where it is lossless."""
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if annotation is Any:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        return _coerce_union(value, args, field)
-    if origin is typing.Literal:
-        if value not in args or isinstance(value, bool) != any(isinstance(a, bool) for a in args):
-            raise ConfigError(field, f"must be one of {list(args)}, got {value!r}")
-        return value
-    if origin is tuple:
-        if isinstance(value, (int, float, str)) and not isinstance(value, bool):
-            value = (value,)
-        if not isinstance(value, (tuple, list)):
-            raise ConfigError(field, f"must be a tuple, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], field) for v in value)
-        if args and len(args) != len(value):
-            raise ConfigError(field, f"must have {len(args)} entries, got {len(value)}")
-        return tuple(_coerce(v, a, field) for v, a in zip(value, args)) if args else tuple(value)
-    if annotation is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(field, f"must be a number, got {value!r}")
-        try:
-            number = float(value)
-        except OverflowError:  # an integer beyond the floats
-            number = math.inf
-        if not math.isfinite(number):
-            raise ConfigError(field, f"must be a finite number, got {value!r}")
-        return number
-    if annotation is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(field, f"must be an integer, got {value!r}")
-        return value
-    if annotation is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(field, f"must be True or False, got {value!r}")
-        return value
-    if annotation is str:
-        if not isinstance(value, str):
-            raise ConfigError(field, f"must be a string, got {value!r}")
-        return value
-    if _is_section(annotation):
-        if isinstance(value, annotation):
-            return value
-        if isinstance(value, dict):
-            return from_dict(annotation, value, prefix=field)
-        raise ConfigError(field, f"must be a {annotation.__name__} section, got {value!r}")
-    return value
+_ADAPTERS: dict[Any, Any] = {}
+_HINTS: dict[type, dict[str, Any]] = {}
+_PROBLEMS = {  # pydantic's error types -> our wording (the others keep pydantic's message)
+    "int_type": "expected an int",
+    "float_type": "expected a number",
+    "finite_number": "expected a finite number",
+    "bool_type": "expected True or False",
+    "string_type": "expected a string",
+    "tuple_type": "expected a tuple",
+    "missing": "has too few entries",
+}
 
 
 def _field_types(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _adapter(annotation: Any, field: str) -> Any:
+    """The pydantic `TypeAdapter` of a (section-free) annotation: strict, floats finite.
+
+    An annotation pydantic cannot validate (a class of its own, say) is a ConfigError naming
+    the field, rather than a value let through unchecked."""
+    if annotation not in _ADAPTERS:
+        import pydantic  # here, not at module level: loading a config does not need it
+
+        try:
+            _ADAPTERS[annotation] = pydantic.TypeAdapter(
+                annotation, config=pydantic.ConfigDict(strict=True, allow_inf_nan=False))
+        except pydantic.PydanticUserError as err:  # PydanticSchemaGenerationError among them
+            raise ConfigError(field, f"has the annotation {_type_name(annotation)}, which the config "
+                                     f"loader cannot validate ({one_line(err).split('. ')[0]})") from None
+    return _ADAPTERS[annotation]
+
+
+def _problem(error: dict) -> str:
+    """One of pydantic's errors as our wording, with the entry of a tuple it is about."""
+    ctx = error.get("ctx", {})
+    if error["type"] == "literal_error":
+        text = f"expected {ctx['expected']}"
+    elif error["type"] == "too_long":
+        text = f"has more than {ctx['max_length']} entries"
+    else:
+        text = _PROBLEMS.get(error["type"]) or error["msg"][:1].lower() + error["msg"][1:]
+    entries = [str(i) for i in error["loc"] if isinstance(i, int)]
+    return f"{text} at entry {'.'.join(entries)}" if entries and error["type"] != "missing" else text
+
+
+def _validate(value: Any, annotation: Any, field: str, from_json: bool) -> Any:
+    """`value` checked and converted by pydantic against a section-free annotation; JSON data
+    (`from_json`) in pydantic's JSON mode, where an array is a tuple."""
+    adapter = _adapter(annotation, field)
+    from pydantic import ValidationError
+
+    try:
+        text = json.dumps(value) if from_json else None
+    except (TypeError, ValueError):  # a set, a numpy array, an object of its own
+        raise ConfigError(field, f"expected a JSON value, got {value!r}") from None
+    try:
+        return adapter.validate_json(text) if from_json else adapter.validate_python(value)
+    except ValidationError as err:
+        problems = dict.fromkeys(_problem(e) for e in err.errors())
+        raise ConfigError(field, f"{'; '.join(problems)}, got {value!r}") from None
+
+
+def _field_value(value: Any, annotation: Any, field: str, from_json: bool) -> Any:
+    """`value` checked against a field's annotation: a section (or a union of sections, or
+    None) here, by its fields; any other annotation by pydantic (`_validate`)."""
+    union = typing.get_origin(annotation) in (typing.Union, types.UnionType)
+    members = typing.get_args(annotation) if union else (annotation,)
+    sections = [m for m in members if _is_section(m)]
+    if not sections:
+        return _validate(value, annotation, field, from_json)
+    if any(not _is_section(m) and m is not type(None) for m in members):
+        raise ConfigError(field, f"has the annotation {_type_name(annotation)}, which the config loader "
+                                 "cannot validate (a section united with a value that is not one)")
+    if value is None and type(None) in members:
+        return None
+    if isinstance(value, tuple(sections)):
+        return value
+    if isinstance(value, dict):
+        # The section whose fields hold every key given; its errors are the user's.
+        fitting = [s for s in sections if set(value) <= {f.name for f in dataclasses.fields(s)}]
+        if fitting or len(sections) == 1:
+            return from_dict((fitting or sections)[0], value, prefix=field)
+        raise ConfigError(field, f"the keys {sorted(value)} fit none of "
+                                 f"{', '.join(s.__name__ for s in sections)}")
+    raise ConfigError(field, f"must be a {' or '.join(s.__name__ for s in sections)} section, got {value!r}")
 
 
 def _replace_path(config: Any, path: list[str], value: Any, prefix: str) -> Any:
@@ -191,7 +214,7 @@ def _replace_path(config: Any, path: list[str], value: Any, prefix: str) -> Any:
             raise ConfigError(full, "is not a section; cannot set sub-fields")
         new = _replace_path(current, rest, value, full)
     else:
-        new = _coerce(value, _field_types(type(config))[name], full)
+        new = _field_value(value, _field_types(type(config))[name], full, from_json=False)
     try:
         return dataclasses.replace(config, **{name: new})
     except ConfigError as err:
@@ -237,7 +260,7 @@ def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
     for f in dataclasses.fields(cls):
         full = f"{prefix}.{f.name}" if prefix else f.name
         if f.name in data:
-            kwargs[f.name] = _coerce(data[f.name], hints[f.name], full)
+            kwargs[f.name] = _field_value(data[f.name], hints[f.name], full, from_json=True)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ConfigError(full, "missing (the field has no default)")
     try:

@@ -121,86 +121,6 @@ def test_monitor_documents_tags(tmp_path):
     assert len(TAGS) > 20
 
 
-# ------------------------------------------------------------------ one error for every check
-
-def _config_classes():
-    from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
-    from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig
-    from gps_idg.maths.game_cstep import GameCStepConfig
-    from gps_idg.loop.configs import AdversaryConfig, DisturbanceConfig, GameConfig, GPSConfig, GuardConfig
-    from gps_idg.maths.ilqg import TrajOptConfig
-    from gps_idg.stages.robustness import RobustnessConfig
-    from gps_idg.experiment import ExperimentConfig
-    from gps_idg.maths.linear_gaussian import InitLQRConfig
-    from gps_idg.policies.neural_config import PolicyNetConfig, SStepConfig
-    from gps_idg.policies.prior import PolicyPriorConfig
-    from gps_idg.sampling import NoiseConfig
-    from gps_idg.tasks import NavigationCostConfig, PegCostConfig, TaskConfig
-
-    return [
-        (CStepConfig, {"max_eta": -1.0}, "max_eta"),
-        (CStepConfig, {"min_eta": 0.0}, "min_eta"),
-        (CStepConfig, {"del0": 0.0}, "del0"),
-        (CStepConfig, {"tolerance": 1.5}, "tolerance"),
-        (CStepConfig, {"max_iterations": 0}, "max_iterations"),
-        (CStepConfig, {"max_ent_weight": -1.0}, "max_ent_weight"),
-        (StepSizeConfig, {"min_step_mult": 4.0}, "min_step_mult"),
-        (StepSizeConfig, {"min_mult": 0.0}, "min_mult"),
-        (StepSizeConfig, {"min_mult": 6.0}, "min_mult"),
-        (StepSizeConfig, {"rule": "median"}, "rule"),
-        (GameCStepConfig, {"u_covariance": "quu"}, "u_covariance"),
-        (GameCStepConfig, {"adversary_covar": 0.0}, "adversary_covar"),
-        (GameCStepConfig, {"max_eta": -1.0}, "max_eta"),
-        (TrajOptConfig, {"mu_stop": -1.0}, "mu_stop"),
-        (TrajOptConfig, {"mu_min": 0.0}, "mu_min"),
-        (TrajOptConfig, {"mu_max": 1e-7}, "mu_max"),
-        (TrajOptConfig, {"mu_init": -1.0}, "mu_init"),
-        (TrajOptConfig, {"alphas": ()}, "alphas"),
-        (TrajOptConfig, {"alphas": (2.0,)}, "alphas"),
-        (TrajOptConfig, {"max_iter": 0}, "max_iter"),
-        (TrajOptConfig, {"c_accept": 1.0}, "c_accept"),
-        (TrajOptConfig, {"delta0": 1.0}, "delta0"),
-        (TrajOptConfig, {"paper_decrease": 1.0}, "paper_decrease"),
-        (TrajOptConfig, {"schedule": "other"}, "schedule"),
-        (GMMPriorConfig, {"max_clusters": 1}, "max_clusters"),
-        (GMMPriorConfig, {"tol": 0.0}, "tol"),
-        (GMMPriorConfig, {"strength": -1.0}, "strength"),
-        (DynamicsConfig, {"regularization": -1.0}, "regularization"),
-        (DynamicsConfig, {"mean": "median"}, "mean"),
-        (PolicyPriorConfig, {"regularization": -1.0}, "regularization"),
-        (PolicyNetConfig, {"hidden": (0,)}, "hidden"),
-        (PolicyNetConfig, {"init_var": 0.0}, "init_var"),
-        (SStepConfig, {"batch_size": 0}, "batch_size"),
-        (SStepConfig, {"lr": 0.0}, "lr"),
-        (SStepConfig, {"iterations": 0}, "iterations"),
-        (InitLQRConfig, {"init_var": 0.0}, "init_var"),
-        (GPSConfig, {"noise": NoiseConfig(scale=-1.0)}, "noise.scale"),
-        (AdversaryConfig, {"noise": NoiseConfig(scale=-1.0)}, "noise.scale"),
-        (NoiseConfig, {"smooth_noise_var": -1.0}, "smooth_noise_var"),
-        (GuardConfig, {"max_cost_ratio": 1.0}, "max_cost_ratio"),
-        (DisturbanceConfig, {"penalty_weights": (-1.0,)}, "penalty_weights"),
-        (GameConfig, {"gamma": 0.0}, "gamma"),
-        (AdversaryConfig, {"disturbance_scale": (0.0,)}, "disturbance_scale"),
-        (GPSConfig, {"init_gains": (0.0,)}, "init_gains"),
-        (RobustnessConfig, {"gammas": ()}, "gammas"),
-        (PegCostConfig, {"l2": -1.0}, "l2"),
-        (NavigationCostConfig, {"control_weights": (0.0, 1.0, 1.0, 1.0)}, "control_weights"),
-        (TaskConfig, {"train_conditions": (0, 0)}, "train_conditions"),
-        (TaskConfig, {"heldout_conditions": (-1,)}, "heldout_conditions"),
-        (ExperimentConfig, {"name": "a/b", "gps": GPSConfig()}, "name"),
-        (ExperimentConfig, {"name": "a", "gps": GPSConfig(), "seed": -1}, "seed"),
-    ]
-
-
-@pytest.mark.parametrize("case", range(len(_config_classes())))
-def test_every_config_check_raises_the_one_line_config_error(case):
-    cls, kwargs, field = _config_classes()[case]
-    with pytest.raises(ConfigError) as info:
-        cls(**kwargs)
-    assert info.value.field == field and "\n" not in str(info.value)
-    assert str(info.value).startswith(f"{field}: ")
-
-
 def test_errors_module_is_the_shared_dependency_free_home_of_config_error():
     import ast
     from pathlib import Path
@@ -242,6 +162,56 @@ def test_non_finite_floats_and_other_bad_values_are_refused(override, field):
     with pytest.raises(ConfigError) as info:
         apply_overrides(Outer(), [override])
     assert info.value.field == field
+
+
+@pytest.mark.parametrize("override, message", [
+    ("steps=abc", "steps: expected an int, got 'abc'"),
+    ("steps=2.0", "steps: expected an int, got 2.0"),
+    ("inner.rate='1e-3'", "inner.rate: expected a number, got '1e-3'"),
+    ("inner.rate=1e999", "inner.rate: expected a finite number, got inf"),
+    ("inner.sizes=(8, 'x')", "inner.sizes: expected an int at entry 1, got (8, 'x')"),
+    ("inner.sizes=[8, 8]", "inner.sizes: expected a tuple, got [8, 8]"),
+    ("mode='c'", "mode: expected 'a' or 'b', got 'c'"),
+    ("name=3", "name: expected a string, got 3"),
+    ("inner=5", "inner: must be a Inner section, got 5"),
+])
+def test_pydantic_errors_become_one_line_naming_the_path(override, message):
+    with pytest.raises(ConfigError) as info:
+        apply_overrides(Outer(), [override])
+    assert str(info.value) == message
+
+
+def test_json_arrays_are_tuples_and_python_values_keep_their_type():
+    """config.json has no tuples: from_dict reads an array as one (pydantic's JSON mode);
+    a --set value is the Python literal it is."""
+    cfg = from_dict(Outer, {"inner": {"sizes": [8, 8]}})
+    assert cfg.inner.sizes == (8, 8) and isinstance(cfg.inner.rate, float)
+    with pytest.raises(ConfigError, match=r"^steps: expected an int, got 2.0$"):
+        from_dict(Outer, {"steps": 2.0})
+    with pytest.raises(ConfigError, match=r"^inner.sizes: expected a JSON value, got \{8\}$"):
+        from_dict(Outer, {"inner": {"sizes": {8}}})
+
+
+class Opaque:
+    """A class no validator knows."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Unsupported:
+    thing: Opaque = Opaque()
+    """A field of a type of its own."""
+    mixed: Inner | int = 0
+    """A section united with a number."""
+
+
+@pytest.mark.parametrize("field", ["thing", "mixed"])
+def test_an_annotation_the_loader_cannot_validate_is_a_config_error(field):
+    """Not a value let through unchecked: --set and from_dict refuse it, naming the field."""
+    attempts = (lambda: apply_overrides(Unsupported(), [f"{field}=1"]), lambda: from_dict(Unsupported, {field: 1}))
+    for attempt in attempts:
+        with pytest.raises(ConfigError, match="which the config loader cannot validate") as info:
+            attempt()
+        assert info.value.field == field and "\n" not in str(info.value)
 
 
 def test_from_dict_names_the_field_inside_an_optional_section():

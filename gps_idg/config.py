@@ -21,7 +21,7 @@ too, never a value let through. pydantic is imported on the first validation, no
 Why `--set` over pydantic, not a CLI generated from the dataclasses (tyro): `--set
 dotted.path=literal` is the interface of `gps_idg.run` and `gps_idg.study` (whose study_spec.json
 records the overrides and checks them on `--resume`), of the docs and the tests; generated flags
-(`--gps.kl-step 1.0`) would change all of them and print tyro's multi-line errors, while
+(`--gps.kl-step 1.0`) would change all of them and bring errors in tyro's own format, while
 `--help` already lists every field with its docstring (`describe`). Why the loader still walks
 the sections itself: pydantic takes no strict/finite/no-extra config for a standard-library
 dataclass from a TypeAdapter (only from a `__pydantic_config__` on each config class, which

@@ -28,7 +28,6 @@ LONG_MODULES = {
     "maths/cstep.py",       # the KL-constrained step: dual search, step-size rule
     "maths/dynamics.py",    # NIW prior, GMM prior, per-step MAP fit, DynamicsModel
     "maths/game_cstep.py",  # the KL-constrained game step and its dual search
-    "maths/ilqg.py",        # iLQG and iDG with their regularisation schedules
     "maths/kernels.py",     # the numba kernels of the LQR and game backward passes
     "maths/lqr.py",         # TV-LQR backward / forward passes, KL between LG distributions
 }
@@ -39,7 +38,6 @@ LONG_FUNCTIONS = {
     ("maths/cstep.py", "kl_constrained_step"),
     ("maths/game_cstep.py", "kl_constrained_game_step"),
     ("maths/idg.py", "game_backward"),
-    ("maths/ilqg.py", "_optimise"),
     ("maths/kernels.py", "_game_lanes"),
     ("maths/lqr.py", "lqr_backward"),
     ("policies/neural.py", "GaussianMLPPolicy.fit"),

@@ -57,17 +57,8 @@ from gps_idg.maths.idg import GameResult, game_backward
 from gps_idg.maths.lqr import LQRResult, lqr_backward
 from gps_idg.errors import require
 
-__all__ = [
-    "Model",
-    "TrajOptConfig",
-    "TrajOptResult",
-    "ilqg",
-    "idg",
-    "rollout",
-    "fd_linearize",
-    "initial_disturbance",
-    "lq_expansion",
-]
+__all__ = ["Model", "TrajOptConfig", "TrajOptResult", "ilqg", "idg", "rollout", "fd_linearize",
+           "initial_disturbance", "lq_expansion"]
 
 _DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
 _STEP_DIVERGED = (ArithmeticError, RuntimeError)
@@ -243,12 +234,7 @@ class TrajOptResult:
     """(xs, us, vs) after each iteration, index 0 the initial one (``keep_history``)."""
 
 
-def rollout(
-    model: Model,
-    x0: np.ndarray,
-    us: np.ndarray,
-    vs: np.ndarray | None = None,
-) -> np.ndarray:
+def rollout(model: Model, x0: np.ndarray, us: np.ndarray, vs: np.ndarray | None = None) -> np.ndarray:
     """Open-loop states [T+1, dX] of the model from x0 under us [T, dU] (and vs [T, dV])."""
     T = us.shape[0]
     xs = np.empty((T + 1, np.asarray(x0).shape[-1]))
@@ -265,6 +251,11 @@ class _Schedule:
         self.cfg = cfg
         self.mu = cfg.mu_init
         self.delta = 1.0
+
+    @property
+    def exhausted(self) -> bool:
+        """mu has grown past ``mu_max``: the iteration gives up."""
+        return self.mu > self.cfg.mu_max
 
     def increase(self) -> None:
         c = self.cfg
@@ -283,14 +274,25 @@ class _Schedule:
             self.mu = max(c.mu_min, self.mu * c.paper_decrease)
 
 
-def lq_expansion(
-    model: Model,
-    cost: TrajectoryCost,
-    xs: np.ndarray,
-    us: np.ndarray,
-    vs: np.ndarray | None,
-    game: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+class _Log:
+    """Per-iteration records of a run: J (index 0: the initial trajectory), mu, alpha and, with
+    ``keep_history``, the trajectories (xs, us, vs)."""
+
+    def __init__(self, J: float, trajectory: tuple, keep_history: bool):
+        self.costs, self.mus, self.alphas = [J], [], []
+        self.history = [trajectory] if keep_history else None
+
+    def iteration(self, mu: float, alpha: float, J: float, trajectory: tuple) -> None:
+        """Record one iteration: its mu, accepted alpha (0: none) and resulting J and trajectory."""
+        self.mus.append(mu)
+        self.alphas.append(alpha)
+        self.costs.append(J)
+        if self.history is not None:
+            self.history.append(trajectory)
+
+
+def lq_expansion(model: Model, cost: TrajectoryCost, xs: np.ndarray, us: np.ndarray, vs: np.ndarray | None,
+                 game: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
     """The LQ problem around a trajectory in delta coordinates (the backward passes' input).
 
     Returns (Fm [T, dX, dX+dW], Cm [T, dX+dW, dX+dW], cv [T, dX+dW], final derivatives at x_T),
@@ -307,177 +309,163 @@ def lq_expansion(
     return Fm, Cm, cv, fin
 
 
-def _optimise(
-    model: Model,
-    cost: TrajectoryCost,
-    x0: np.ndarray,
-    us0: np.ndarray,
-    vs0: np.ndarray | None,
-    game: bool,
-    config: TrajOptConfig,
-) -> TrajOptResult:
-    cfg = config
-    if cfg.schedule not in ("tassa", "paper"):
-        raise ValueError(f"unknown schedule {cfg.schedule!r}")
+def _backward_pass(expansion: tuple, dU: int, game: bool,
+                   sched: _Schedule) -> tuple[LQRResult | GameResult | None, int]:
+    """The backward pass at ``sched.mu``, raising mu until it succeeds: (its result, or None once
+    mu passed mu_max; the number of failed passes)."""
+    Fm, Cm, cv, fin = expansion
+    zero_fv = np.zeros(Fm.shape[:-1])
+    failures = 0
+    while True:
+        if game:
+            bw = game_backward(Fm, zero_fv, Cm, cv, dU, mu_u=sched.mu, mu_v=sched.mu,
+                               Vxx_final=fin.lxx, Vx_final=fin.lx)
+            ok = bool(bw.solved_all)  # the regularised solve; the saddle is checked at the end
+        else:
+            bw = lqr_backward(Fm, zero_fv, Cm, cv, reg=sched.mu, Vxx_final=fin.lxx, Vx_final=fin.lx)
+            ok = bool(bw.pd_ok)
+        if ok:
+            return bw, failures
+        failures += 1
+        sched.increase()
+        if sched.exhausted:
+            return None, failures
+
+
+def _gains(bw: LQRResult | GameResult, game: bool) -> tuple:
+    """(Ku, ku, Kv, kv) of a backward pass (Kv, kv None for iLQG)."""
+    return (bw.Ku, bw.ku, bw.Kv, bw.kv) if game else (bw.K, bw.k, None, None)
+
+
+def _feedforward_size(ku: np.ndarray, kv: np.ndarray | None, us: np.ndarray,
+                      vs: np.ndarray | None) -> float:
+    """mean_t max_i |k_t,i| / (|w_t,i| + 1) over the optimised players' feedforward (kv None:
+    u only)."""
+    kk, ww = (ku, us) if kv is None else (np.concatenate([ku, kv], axis=-1),
+                                          np.concatenate([us, vs], axis=-1))
+    return float(np.mean(np.max(np.abs(kk) / (np.abs(ww) + 1.0), axis=-1)))
+
+
+def _forward(model: Model, x0: np.ndarray, nominal: tuple, alpha: float, gains: tuple) -> tuple | None:
+    """The closed-loop rollout of step size alpha (module docstring): (xs, us, vs), or None where
+    an action diverged (or is NaN) or the model's next state is not finite."""
+    xs, us, vs = nominal
+    Ku, ku, Kv, kv = gains
+    xn, un = np.empty_like(xs), np.empty_like(us)
+    vn = None if vs is None else np.empty_like(vs)
+    xn[0] = x0
+    for t in range(us.shape[0]):
+        dx = xn[t] - xs[t]
+        un[t] = us[t] + alpha * ku[t] + Ku[t] @ dx
+        if kv is not None:
+            vn[t] = vs[t] + alpha * kv[t] + Kv[t] @ dx
+        elif vs is not None:
+            vn[t] = vs[t]
+        if not (np.abs(un[t]).max() < _DIVERGED and (vn is None or np.abs(vn[t]).max() < _DIVERGED)):
+            return None  # do not feed such actions to the model
+        try:
+            xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
+        except _STEP_DIVERGED:  # the model refused the step (a simulator's PhysicsError)
+            return None
+        if not np.isfinite(xn[t + 1]).all():
+            return None
+    return xn, un, vn
+
+
+def _line_search(model: Model, cost: TrajectoryCost, x0: np.ndarray, nominal: tuple, J: float,
+                 bw: LQRResult | GameResult, game: bool, cfg: TrajOptConfig) -> tuple | None:
+    """Backtracking over ``cfg.alphas``: the first accepted (alpha, (xs, us, vs), J), or None."""
+    gains = _gains(bw, game)
+    dV0, dV1 = bw.dV.sum(axis=0)
+    tiny = 1e-12 * (1.0 + abs(J))
+    for alpha in cfg.alphas:
+        candidate = _forward(model, x0, nominal, alpha, gains)
+        if candidate is None:
+            continue
+        with np.errstate(over="ignore", invalid="ignore"):
+            Jn = float(cost.total(*candidate))
+        if not np.isfinite(Jn):
+            continue
+        expected = alpha * dV0 + alpha**2 * dV1
+        actual = Jn - J
+        # (a negligible expected change: iLQG accepts no increase, the game any change)
+        ok = actual / expected > cfg.c_accept if abs(expected) > tiny else game or actual <= tiny
+        if ok:
+            return float(alpha), candidate, Jn
+    return None
+
+
+def _saddle(model: Model, cost: TrajectoryCost, xs: np.ndarray, us: np.ndarray,
+            vs: np.ndarray) -> np.ndarray:
+    """[T] bool: the saddle condition of the unregularised game at the trajectory (iDG)."""
+    Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, True)
+    return game_backward(Fm, np.zeros(Fm.shape[:-1]), Cm, cv, us.shape[-1], Vxx_final=fin.lxx,
+                         Vx_final=fin.lx).bounded
+
+
+def _optimise(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs0: np.ndarray | None,
+              game: bool, cfg: TrajOptConfig) -> TrajOptResult:
+    """The iteration of ``ilqg`` (``game`` False) and ``idg`` (module docstring)."""
     x0 = np.asarray(x0, dtype=float)
     us = np.array(us0, dtype=float)
     vs = None if vs0 is None else np.array(vs0, dtype=float)
-    T, dU = us.shape
-    dX = x0.shape[0]
-    dV = 0 if vs is None else vs.shape[1]
     xs = rollout(model, x0, us, vs)
     J = float(cost.total(xs, us, vs))
     if not np.isfinite(J):
         raise ValueError("the initial trajectory has a non-finite cost")
-    sched = _Schedule(cfg)
-    costs, mus, alphas = [J], [], []
-    history = [(xs, us, vs)] if cfg.keep_history else []
+    sched, log = _Schedule(cfg), _Log(J, (xs, us, vs), cfg.keep_history)
     backward: LQRResult | GameResult | None = None
-    failures = accepted = 0
+    expansion, failures = None, 0
     converged, reason = False, "max_iter reached"
-    it = 0
-    need_derivatives = True
-
-    while it < cfg.max_iter:
-        if need_derivatives:
-            Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, game)
-            need_derivatives = False
-        zero_fv = np.zeros((T, dX))
-        # Backward pass, raising mu until it succeeds.
-        while True:
-            if game:
-                bw = game_backward(Fm, zero_fv, Cm, cv, dU, mu_u=sched.mu, mu_v=sched.mu,
-                                   Vxx_final=fin.lxx, Vx_final=fin.lx)
-                ok = bool(bw.solved_all)  # the regularised solve; the saddle is checked at the end
-            else:
-                bw = lqr_backward(Fm, zero_fv, Cm, cv, reg=sched.mu, Vxx_final=fin.lxx,
-                                  Vx_final=fin.lx)
-                ok = bool(bw.pd_ok)
-            if ok:
-                break
-            failures += 1
-            sched.increase()
-            if sched.mu > cfg.mu_max:
-                break
-        if sched.mu > cfg.mu_max:
+    while len(log.mus) < cfg.max_iter:
+        if expansion is None:
+            expansion = lq_expansion(model, cost, xs, us, vs, game)
+        bw, failed = _backward_pass(expansion, us.shape[1], game, sched)
+        failures += failed
+        if bw is None:
             reason = "regulariser exceeded mu_max in the backward pass"
             break
-        it += 1
         backward = bw
-        if game:
-            Ku, ku, Kv, kv = bw.Ku, bw.ku, bw.Kv, bw.kv
-            kk = np.concatenate([ku, kv], axis=-1)
-            ww = np.concatenate([us, vs], axis=-1)
-        else:
-            Ku, ku, Kv, kv = bw.K, bw.k, None, None
-            kk, ww = ku, us
-        gnorm = float(np.mean(np.max(np.abs(kk) / (np.abs(ww) + 1.0), axis=-1)))
-        if gnorm < cfg.tol_grad and sched.mu < cfg.mu_stop:
-            mus.append(sched.mu)
-            alphas.append(0.0)
-            costs.append(J)
-            if cfg.keep_history:
-                history.append((xs, us, vs))
+        _, ku, _, kv = _gains(bw, game)
+        if _feedforward_size(ku, kv, us, vs) < cfg.tol_grad and sched.mu < cfg.mu_stop:
+            log.iteration(sched.mu, 0.0, J, (xs, us, vs))
             converged, reason = True, "feedforward below tol_grad"
             break
-        dV0, dV1 = bw.dV.sum(axis=0)
-        # Forward pass with backtracking line search.
-        step_taken = 0.0
-        for alpha in cfg.alphas:
-            xn = np.empty_like(xs)
-            un = np.empty_like(us)
-            vn = None if vs is None else np.empty_like(vs)
-            xn[0] = x0
-            finite = True
-            for t in range(T):
-                dx = xn[t] - xs[t]
-                un[t] = us[t] + alpha * ku[t] + Ku[t] @ dx
-                if game:
-                    vn[t] = vs[t] + alpha * kv[t] + Kv[t] @ dx
-                elif vs is not None:
-                    vn[t] = vs[t]
-                if not (np.abs(un[t]).max() < _DIVERGED
-                        and (vn is None or np.abs(vn[t]).max() < _DIVERGED)):
-                    finite = False  # diverged (or NaN): do not feed such actions to the model
-                    break
-                try:
-                    xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
-                except _STEP_DIVERGED:  # the model refused the step (a simulator's PhysicsError)
-                    finite = False
-                    break
-                if not np.isfinite(xn[t + 1]).all():
-                    finite = False
-                    break
-            if not finite:
-                continue
-            with np.errstate(over="ignore", invalid="ignore"):
-                Jn = float(cost.total(xn, un, vn))
-            if not np.isfinite(Jn):
-                continue
-            expected = alpha * dV0 + alpha**2 * dV1
-            actual = Jn - J
-            tiny = 1e-12 * (1.0 + abs(J))
-            if abs(expected) > tiny:
-                ok = actual / expected > cfg.c_accept
-            else:
-                ok = game or actual <= tiny
-            if ok:
-                step_taken = float(alpha)
-                break
-        mus.append(sched.mu)
-        alphas.append(step_taken)
-        if step_taken > 0.0:
-            accepted += 1
-            change = Jn - J
-            xs, us, vs, J = xn, un, vn, Jn
-            need_derivatives = True
-            sched.decrease()
-            costs.append(J)
-            if cfg.keep_history:
-                history.append((xs, us, vs))
-            if abs(change) < cfg.tol_rel * abs(J):
-                converged, reason = True, "relative change of J below tol_rel"
-                break
-        else:
-            costs.append(J)
-            if cfg.keep_history:
-                history.append((xs, us, vs))
+        step = _line_search(model, cost, x0, (xs, us, vs), J, bw, game, cfg)
+        if step is None:
+            log.iteration(sched.mu, 0.0, J, (xs, us, vs))
             sched.increase()
-            if sched.mu > cfg.mu_max:
+            if sched.exhausted:
                 reason = "regulariser exceeded mu_max in the line search"
                 break
+            continue
+        alpha, (xs, us, vs), Jn = step
+        log.iteration(sched.mu, alpha, Jn, (xs, us, vs))
+        change, J, expansion = Jn - J, Jn, None
+        sched.decrease()
+        if abs(change) < cfg.tol_rel * abs(J):
+            converged, reason = True, "relative change of J below tol_rel"
+            break
 
-    saddle = None
-    if game:
-        Fm, Cm, cv, fin = lq_expansion(model, cost, xs, us, vs, game)
-        plain = game_backward(Fm, np.zeros((T, dX)), Cm, cv, dU, Vxx_final=fin.lxx,
-                              Vx_final=fin.lx)
-        saddle = plain.bounded
-        if converged and not saddle.all():
-            converged = False
-            reason += f"; no saddle at {int((~saddle).sum())} of {T} steps of the final trajectory"
+    saddle = _saddle(model, cost, xs, us, vs) if game else None
+    if converged and game and not saddle.all():
+        converged = False
+        reason += f"; no saddle at {int((~saddle).sum())} of {len(saddle)} steps of the final trajectory"
+    T, dU, dX = us.shape[0], us.shape[1], x0.shape[0]
     if backward is None:
-        K = np.zeros((T, dU, dX))
-        Kv_out = np.zeros((T, dV, dX)) if game else None
+        K, Kv = np.zeros((T, dU, dX)), (np.zeros((T, vs.shape[1], dX)) if game else None)
     else:
-        K = backward.Ku if game else backward.K
-        Kv_out = backward.Kv if game else None
+        K, _, Kv, _ = _gains(backward, game)
     return TrajOptResult(
-        xs=xs, us=us, vs=vs, K=K, Kv=Kv_out, backward=backward, cost=np.array(costs),
-        iterations=it, accepted=accepted, mu=np.array(mus), alpha=np.array(alphas),
-        backward_failures=failures, converged=converged, reason=reason, saddle=saddle,
-        history=tuple(history),
+        xs=xs, us=us, vs=vs, K=K, Kv=Kv, backward=backward, cost=np.array(log.costs),
+        iterations=len(log.mus), accepted=sum(a > 0.0 for a in log.alphas), mu=np.array(log.mus),
+        alpha=np.array(log.alphas), backward_failures=failures, converged=converged,
+        reason=reason, saddle=saddle, history=tuple(log.history or ()),
     )
 
 
-def ilqg(
-    model: Model,
-    cost: TrajectoryCost,
-    x0: np.ndarray,
-    us0: np.ndarray,
-    vs: np.ndarray | None = None,
-    config: TrajOptConfig = TrajOptConfig(),
-) -> TrajOptResult:
+def ilqg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs: np.ndarray | None = None,
+         config: TrajOptConfig = TrajOptConfig()) -> TrajOptResult:
     """iLQG (Tassa et al. 2012) from the initial controls us0 [T, dU].
 
     Args:
@@ -489,14 +477,8 @@ def ilqg(
     return _optimise(model, cost, x0, us0, vs, False, config)
 
 
-def idg(
-    model: Model,
-    cost: TrajectoryCost,
-    x0: np.ndarray,
-    us0: np.ndarray,
-    vs0: np.ndarray,
-    config: TrajOptConfig = TrajOptConfig(schedule="paper"),
-) -> TrajOptResult:
+def idg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs0: np.ndarray,
+        config: TrajOptConfig = TrajOptConfig(schedule="paper")) -> TrajOptResult:
     """Minimax iterative dynamic game: u minimises and v maximises the cost (module docstring).
 
     Args:

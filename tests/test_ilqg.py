@@ -149,9 +149,9 @@ def test_ilqg_pendulum_swing_up(schedule):
 
 
 def test_a_step_the_model_refuses_rejects_the_candidate():
-    """A model whose step raises (as an environment's step_state raises PhysicsError where MuJoCo
-    warns) at some line-search candidates: those candidates are rejected like non-finite ones and
-    the solver goes on, never accepting a trajectory the model refused."""
+    """A model that refuses some line-search candidates' steps (a NaN next state, as
+    Model.from_env gives where an environment's step_state raises PhysicsError): those candidates
+    are rejected and the solver goes on, never accepting a trajectory the model refused."""
     free = ilqg(PENDULUM, pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)), config=TrajOptConfig(tol_rel=1e-6))
     limit = 0.95 * np.abs(free.xs[:, 1]).max()  # the free optimum is out of bounds
     refused = [0]
@@ -160,7 +160,7 @@ def test_a_step_the_model_refuses_rejects_the_candidate():
         nxt = pendulum_step(x, u, v)
         if abs(nxt[1]) > limit:
             refused[0] += 1
-            raise RuntimeError("Physics state is invalid")
+            return np.full(2, np.nan)
         return nxt
 
     res = ilqg(Model(step, pendulum_linearize), pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)),
@@ -169,6 +169,43 @@ def test_a_step_the_model_refuses_rejects_the_candidate():
     assert np.abs(res.xs[:, 1]).max() <= limit
     assert res.cost[-1] >= free.cost[-1] and np.all(np.diff(res.cost) <= 1e-12)
     assert abs(res.xs[-1, 0] - np.pi) < 0.1
+
+
+def test_an_error_a_model_step_raises_propagates():
+    """The solver takes no exception for a refused step: a RuntimeError (or a FloatingPointError)
+    from a buggy model at a line-search candidate propagates instead of rejecting the candidate."""
+    for error in (RuntimeError, FloatingPointError):
+        def step(x, u, v=None):
+            if abs(u[0]) > 0.0:  # every candidate after the initial (zero) controls
+                raise error("a bug in the model")
+            return pendulum_step(x, u, v)
+
+        with pytest.raises(error, match="a bug in the model"):
+            ilqg(Model(step, pendulum_linearize), pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)))
+
+
+def test_a_step_the_model_refuses_at_the_initial_trajectory_raises():
+    """A NaN state on the initial trajectory (nothing to fall back to) is a ValueError."""
+    def step(x, u, v=None):
+        return np.full(2, np.nan)
+
+    with pytest.raises(ValueError, match="initial trajectory has a non-finite state"):
+        ilqg(Model(step, pendulum_linearize), pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)))
+
+
+def test_model_from_env_turns_physics_error_into_a_nan_state():
+    """Model.from_env: where step_state raises the environment's PhysicsError (a huge disturbance
+    diverges the simulation) the step is an all-NaN state; otherwise step_state's own state."""
+    from gps_idg import envs
+
+    env = envs.make("youbot")
+    model = Model.from_env(env)
+    u, v = np.zeros(env.dU), np.full(env.dV, 1e12)
+    with pytest.raises(env.PhysicsError):
+        env.step_state(env.x0, u, v)
+    refused = model.step(env.x0, u, v)
+    assert refused.shape == (env.dX,) and np.isnan(refused).all()
+    np.testing.assert_array_equal(model.step(env.x0, u, None), env.step_state(env.x0, u))
 
 
 @pytest.mark.parametrize("schedule", ["tassa", "paper"])

@@ -153,6 +153,11 @@ class GpsEnvironment(control.Environment):
         fd_centered: central instead of forward differences in `linearize` (twice the cost).
     """
 
+    PhysicsError = control.PhysicsError
+    """What `step`, `step_state` and `linearize` raise where the simulation diverged (dm-control's
+    class, here for code that takes an environment without importing dm-control or the envs:
+    `gps_idg.maths.ilqg.Model.from_env`)."""
+
     def __init__(self, physics: GpsPhysics, task: GpsTask, *, n_sub_steps: int, T: int,
                  condition: int, num_conditions: int, held_out_conditions: tuple[int, ...],
                  fd_eps: float = 1e-6, fd_centered: bool = False):

@@ -25,9 +25,10 @@ forward pass rolls out the real model with
 for alpha in ``alphas`` (backtracking, largest first), and accepts the first step whose actual
 over expected change of J, z = (J_hat - J) / (alpha dV0 + alpha^2 dV1), exceeds ``c_accept``
 (the backward pass's ``dV``; for the game it includes the u-v cross term that the seed paper
-omits). A failed backward pass (Q_uu + mu I not PD; for the game, the regularised solve of
-``GameResult.solved`` failing) or a failed line search increases mu; an accepted step decreases
-it. Schedules:
+omits). A candidate is rejected where an action exceeds 1e8 in magnitude, a next state is not
+finite (how a model reports a step it refuses) or J_hat is not finite. A failed backward pass
+(Q_uu + mu I not PD; for the game, the regularised solve of ``GameResult.solved`` failing) or a
+failed line search increases mu; an accepted step decreases it. Schedules:
 
 - ``tassa`` (Tassa, Erez & Todorov 2012): increase delta <- max(delta0, delta delta0),
   mu <- max(mu_min, mu delta); decrease delta <- min(1/delta0, delta / delta0),
@@ -61,10 +62,6 @@ __all__ = ["Model", "TrajOptConfig", "TrajOptResult", "ilqg", "idg", "rollout", 
            "initial_disturbance", "lq_expansion"]
 
 _DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
-_STEP_DIVERGED = (ArithmeticError, RuntimeError)
-"""What a model's step may raise at a line-search candidate to say it diverged (dm_control's
-PhysicsError, which `GpsEnvironment.step_state` raises where MuJoCo warns, is a RuntimeError):
-the candidate is rejected like one with a non-finite cost. At the initial trajectory it propagates."""
 
 StepFn = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
 LinearizeFn = Callable[
@@ -78,7 +75,8 @@ class Model:
     """A discrete-time model x' = step(x, u, v) with Jacobians along trajectories."""
 
     step: StepFn
-    """One step from a single state: (x [dX], u [dU], v [dV] or None) -> x' [dX]."""
+    """One step from a single state: (x [dX], u [dU], v [dV] or None) -> x' [dX]; a step the
+    model refuses (a diverged simulation) gives a non-finite x'. What it raises propagates."""
     linearize: LinearizeFn
     """(xs [T, dX], us [T, dU], vs [T, dV] or None) -> (fx [T, dX, dX], fu [T, dX, dU],
     fv [T, dX, dV] or None), the Jacobians of step at each (x_t, u_t, v_t)."""
@@ -87,15 +85,24 @@ class Model:
     def from_env(cls, env: Any) -> Model:
         """Wrap an environment's ``step_state`` and ``linearize`` (docs/architecture.md).
 
+        A step the simulator refuses, where ``step_state`` raises the environment's
+        ``PhysicsError`` (MuJoCo warned: the simulation diverged), gives an all-NaN x' [dX].
         Uses the full-state Jacobians of the environment's ``Linearization``
         (``fx_full``, ``fu_full``, ``fv_full``: the physics Jacobians chained with the state map).
         """
+        refused = env.PhysicsError
+
+        def step(x, u, v):
+            try:
+                return env.step_state(x, u, v)
+            except refused:
+                return np.full(env.dX, np.nan)
 
         def linearize(xs, us, vs):
             lin = env.linearize(xs, us, vs)
             return lin.fx_full, lin.fu_full, (lin.fv_full if vs is not None else None)
 
-        return cls(step=env.step_state, linearize=linearize)
+        return cls(step=step, linearize=linearize)
 
 
 def fd_linearize(step: StepFn, eps: float = 1e-6) -> LinearizeFn:
@@ -363,11 +370,8 @@ def _forward(model: Model, x0: np.ndarray, nominal: tuple, alpha: float, gains: 
             vn[t] = vs[t]
         if not (np.abs(un[t]).max() < _DIVERGED and (vn is None or np.abs(vn[t]).max() < _DIVERGED)):
             return None  # do not feed such actions to the model
-        try:
-            xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
-        except _STEP_DIVERGED:  # the model refused the step (a simulator's PhysicsError)
-            return None
-        if not np.isfinite(xn[t + 1]).all():
+        xn[t + 1] = model.step(xn[t], un[t], None if vn is None else vn[t])
+        if not np.isfinite(xn[t + 1]).all():  # (the model refused the step)
             return None
     return xn, un, vn
 
@@ -410,9 +414,9 @@ def _optimise(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarra
     us = np.array(us0, dtype=float)
     vs = None if vs0 is None else np.array(vs0, dtype=float)
     xs = rollout(model, x0, us, vs)
-    J = float(cost.total(xs, us, vs))
+    J = float(cost.total(xs, us, vs)) if np.isfinite(xs).all() else np.nan
     if not np.isfinite(J):
-        raise ValueError("the initial trajectory has a non-finite cost")
+        raise ValueError("the initial trajectory has a non-finite state (a step the model refused) or cost")
     sched, log = _Schedule(cfg), _Log(J, (xs, us, vs), cfg.keep_history)
     backward: LQRResult | GameResult | None = None
     expansion, failures = None, 0

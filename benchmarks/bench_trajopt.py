@@ -183,9 +183,9 @@ def bench_backward(calls: int, repeats: int) -> None:
 
 
 def bench_youbot(gammas: tuple[float, ...]) -> None:
-    """iLQG / iDG iteration counts on the youBot task (costs of costs.youbot_cost)."""
+    """iLQG / iDG iteration counts on the youBot task (costs of youbot_cost.youbot_cost)."""
     from gps_idg import envs
-    from gps_idg.maths.costs import youbot_cost
+    from gps_idg.maths.youbot_cost import youbot_cost
     from gps_idg.maths.ilqg import (
         Model,
         TrajOptConfig,

@@ -13,6 +13,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from gps_idg.maths import costs
+from gps_idg.maths.action_costs import CoshControlCost, TorqueCost
+from gps_idg.maths.state_costs import SmoothAbsStateCost, StateEndEffectorCost, StateQuadraticCost
 from gps_idg.config import require
 
 __all__ = [
@@ -145,12 +147,10 @@ def _peg_cost(cfg: PegCostConfig, env: Any) -> costs.TrajectoryCost:
     target = np.asarray(env.ee_target, dtype=float)
     wp = np.asarray(cfg.ee_weights, dtype=float)
     index = tuple(range(env.dX))[env.ee_slice]
-    ee = costs.StateEndEffectorCost(target=target, wp=wp, l1=cfg.l1, l2=cfg.l2, alpha=cfg.alpha,
-                                    index=index)
-    ee_final = costs.StateEndEffectorCost(target=target, wp=wp * cfg.final_weight_multiplier,
-                                          l1=cfg.final_l1, l2=cfg.final_l2, alpha=cfg.alpha,
-                                          index=index)
-    running = costs.CostSum(("torque", costs.TorqueCost(wu=wu), 1.0), ("ee", ee, 1.0))
+    ee = StateEndEffectorCost(target=target, wp=wp, l1=cfg.l1, l2=cfg.l2, alpha=cfg.alpha, index=index)
+    ee_final = StateEndEffectorCost(target=target, wp=wp * cfg.final_weight_multiplier,
+                                    l1=cfg.final_l1, l2=cfg.final_l2, alpha=cfg.alpha, index=index)
+    running = costs.CostSum(("torque", TorqueCost(wu=wu), 1.0), ("ee", ee, 1.0))
     final = costs.CostSum(("ee", ee, 1.0), ("ee_final", ee_final, 1.0))
     return costs.TrajectoryCost(running=running, final=final)
 
@@ -188,10 +188,10 @@ class AppliedControlCost(costs.CostTerm):
 
 def _navigation_cost(cfg: NavigationCostConfig, env: Any) -> costs.TrajectoryCost:
     goal = np.asarray(env.goal, dtype=float)
-    pose = costs.SmoothAbsStateCost(target=goal, wx=np.asarray(cfg.state_weights), alpha=cfg.state_alpha,
-                                    index=(0, 1, 2))
-    control = costs.CoshControlCost(alpha=cfg.control_alpha, wu=np.asarray(cfg.control_weights),
-                                    elementwise=cfg.control_elementwise)
+    pose = SmoothAbsStateCost(target=goal, wx=np.asarray(cfg.state_weights), alpha=cfg.state_alpha,
+                              index=(0, 1, 2))
+    control = CoshControlCost(alpha=cfg.control_alpha, wu=np.asarray(cfg.control_weights),
+                              elementwise=cfg.control_elementwise)
     if cfg.applied_control:
         spec = env.action_spec()
         control = AppliedControlCost(control, np.asarray(spec.minimum, dtype=float),
@@ -199,7 +199,7 @@ def _navigation_cost(cfg: NavigationCostConfig, env: Any) -> costs.TrajectoryCos
     running = [("pose", pose, 1.0), ("control", control, 1.0)]
     final = [("pose", pose, cfg.final_multiplier)] if cfg.final_multiplier > 0 else []
     if cfg.velocity_weight > 0:
-        vel = costs.StateQuadraticCost(target=np.zeros(3), wx=cfg.velocity_weight, index=(3, 4, 5))
+        vel = StateQuadraticCost(target=np.zeros(3), wx=cfg.velocity_weight, index=(3, 4, 5))
         running.append(("velocity", vel, 1.0))
         if cfg.final_multiplier > 0:
             final.append(("velocity", vel, cfg.final_multiplier))

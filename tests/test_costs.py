@@ -3,17 +3,13 @@
 import numpy as np
 import pytest
 
-from gps_idg.maths.costs import (
-    CoshControlCost,
-    CostSum,
-    DisturbancePenalty,
+from gps_idg.maths.action_costs import CoshControlCost, DisturbancePenalty, TorqueCost
+from gps_idg.maths.costs import CostSum, TrajectoryCost, quadratic_form
+from gps_idg.maths.state_costs import (
     FkEndEffectorCost,
     SmoothAbsStateCost,
     StateEndEffectorCost,
     StateQuadraticCost,
-    TorqueCost,
-    TrajectoryCost,
-    quadratic_form,
     ramp_multiplier,
 )
 

@@ -5,13 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gps_idg.maths.costs import (
-    CostSum,
-    DisturbancePenalty,
-    StateQuadraticCost,
-    TorqueCost,
-    TrajectoryCost,
-)
+from gps_idg.maths.action_costs import DisturbancePenalty, TorqueCost
+from gps_idg.maths.costs import CostSum, TrajectoryCost
 from gps_idg.maths.idg import game_backward
 from gps_idg.maths.ilqg import (
     Model,
@@ -24,6 +19,7 @@ from gps_idg.maths.ilqg import (
     rollout,
 )
 from gps_idg.maths.lqr import lqr_backward
+from gps_idg.maths.state_costs import StateQuadraticCost
 
 DT, G, DAMPING = 0.05, 9.81, 0.1  # (s), (m/s^2), (1/s); unit mass and length
 
@@ -361,7 +357,7 @@ def test_regularisation_schedule_sequence(schedule, gamma, mu_init):
 def youbot_runs(condition, gammas, schedule="paper"):
     """iLQG and iDG on the youBot task: (env, ilqg result, {gamma: idg result})."""
     from gps_idg import envs
-    from gps_idg.maths.costs import youbot_cost
+    from gps_idg.maths.youbot_cost import youbot_cost
 
     env = envs.make("youbot", condition=condition)
     model = Model.from_env(env)

@@ -24,7 +24,6 @@ MAX_FUNCTION_LINES = 80  # end_lineno - lineno of a def, its docstring included
 
 LONG_MODULES = {
     # Still over MAX_MODULE_LINES; each is one concept whose split is a later step of issue 15.
-    "maths/costs.py",       # the cost terms and their analytic derivatives
     "maths/cstep.py",       # the KL-constrained step: dual search, step-size rule
     "maths/dynamics.py",    # NIW prior, GMM prior, per-step MAP fit, DynamicsModel
     "maths/game_cstep.py",  # the KL-constrained game step and its dual search

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from gps_idg import envs, run
-from gps_idg.maths import costs
+from gps_idg.maths.action_costs import CoshControlCost, DisturbancePenalty
 from gps_idg.config import load_experiment
 from gps_idg.tasks import AppliedControlCost, NavigationCostConfig, TaskConfig, build_cost
 from ci_settings import CI_SWEEP, sets
@@ -105,9 +105,9 @@ def test_youbot_mdgps_idg_ci(tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
-def _cosh() -> costs.CoshControlCost:
+def _cosh() -> CoshControlCost:
     cfg = NavigationCostConfig()
-    return costs.CoshControlCost(alpha=cfg.control_alpha, wu=np.ones(4), elementwise=True)
+    return CoshControlCost(alpha=cfg.control_alpha, wu=np.ones(4), elementwise=True)
 
 
 def test_applied_control_cost_equals_cosh_inside_the_bounds_and_is_flat_outside():
@@ -136,7 +136,7 @@ def test_applied_control_cost_equals_cosh_inside_the_bounds_and_is_flat_outside(
 def test_applied_control_cost_leaves_the_disturbance_block():
     rng = np.random.default_rng(1)
     term = AppliedControlCost(_cosh(), -2.0 * np.ones(4), 2.0 * np.ones(4))
-    pen = costs.DisturbancePenalty(gamma=3.0, wv=np.ones(4))
+    pen = DisturbancePenalty(gamma=3.0, wv=np.ones(4))
     x, u, v = rng.normal(size=(5, 6)), 3.0 * rng.normal(size=(5, 4)), rng.normal(size=(5, 4))
     total = term(x, u, v) + pen(x, u, v)
     np.testing.assert_allclose(total.luu[..., 4:, 4:], pen(x, u, v).luu[..., 4:, 4:])

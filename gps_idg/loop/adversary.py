@@ -22,6 +22,7 @@ from gps_idg.loop.expansion import condition_costs, expand_cost, fold_final_cost
 from gps_idg.loop.faults import NoConditionLeftError
 from gps_idg.loop.metrics import _jsonable, _metrics
 from gps_idg.maths import costs as costs_lib
+from gps_idg.maths.action_costs import DisturbancePenalty
 from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
 from gps_idg.sampling import NoiseConfig
 from gps_idg.tasks import TaskConfig
@@ -60,7 +61,7 @@ class Adversary:
         self.local = LocalControllers(initial, config.dynamics, self.rng, config.kl_step, 1.0, 1.0,
                                       config.step, config.cstep)
         wv = penalty_weights(task, config, self.dV)
-        self.penalty = costs_lib.DisturbancePenalty(gamma=self.gamma, form=config.penalty, wv=wv)
+        self.penalty = DisturbancePenalty(gamma=self.gamma, form=config.penalty, wv=wv)
         self._unit_penalty = dataclasses.replace(self.penalty, gamma=1.0)
         self.history: list[dict] = []
         self.best_controllers: LinearGaussianPolicy = self.local.controllers

@@ -48,6 +48,7 @@ from gps_idg.loop.state import (
     _rng_state, _set_rng_state,
 )
 from gps_idg.maths import costs as costs_lib
+from gps_idg.maths.action_costs import DisturbancePenalty
 from gps_idg.maths.linear_gaussian import LinearGaussianPolicy, init_lqr
 from gps_idg.policies.neural import GaussianMLPPolicy
 from gps_idg.policies.prior import PolicyPriorGMM
@@ -102,7 +103,7 @@ class GPS:
             self.game_cstep = dataclasses.replace(
                 config.game.cstep, adversary_covar=float(np.mean((config.game.exploration_std * scale) ** 2)))
             wv = penalty_weights(task, config.game, self.dV)
-            self.penalty = costs_lib.DisturbancePenalty(gamma=config.game.gamma, form=config.game.penalty, wv=wv)
+            self.penalty = DisturbancePenalty(gamma=config.game.gamma, form=config.game.penalty, wv=wv)
         if config.algorithm in ("mdgps", "mdgps_idg"):
             self.policy = GaussianMLPPolicy(self.observation.dO, self.dU, config.policy, seed=self.seed)
             self.policy_priors = [PolicyPriorGMM(config.policy_prior, rng=np.random.default_rng(self.rng.integers(2**63)))

@@ -22,7 +22,7 @@ rollout whose disturbance or state blows up (|v| > 1e8 N m, |x| > 1e6) stops the
 counted as diverged (MuJoCo would reset such a state silently).
 
 Costs (the seed paper's, scaled for our model; the defaults are those of
-``gps_idg.maths.costs.youbot_cost``):
+``gps_idg.maths.youbot_cost.youbot_cost``):
 
     l(x, u, v) = sqrt(pose_alpha + (q - q*)' diag(pose_weights) (q - q*))
                  + control_scale * C(u; control_weights)
@@ -59,9 +59,12 @@ import numpy as np
 
 from gps_idg import checkpoint
 from gps_idg.maths import costs
+from gps_idg.maths.action_costs import CoshControlCost, DisturbancePenalty
 from gps_idg.maths.idg import game_backward
 from gps_idg.maths.ilqg import Model, TrajOptConfig, idg, ilqg, initial_disturbance, lq_expansion
 from gps_idg.maths.lqr import lqr_backward
+from gps_idg.maths.state_costs import SmoothAbsStateCost
+from gps_idg.maths.youbot_cost import YOUBOT_CONTROL_SCALE, YOUBOT_DISTURBANCE_SCALE
 from gps_idg.config import require
 
 __all__ = [
@@ -104,12 +107,12 @@ class TrajOptStageConfig:
     """alpha of sqrt(alpha + dq' diag(wx) dq) (m^2; the paper's)."""
     control_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     """wu of the cosh control cost (the paper's)."""
-    control_scale: float = costs.YOUBOT_CONTROL_SCALE
+    control_scale: float = YOUBOT_CONTROL_SCALE
     """Multiplier alpha_u^2 of the cosh control cost (paper: alpha^2 = 1e-8; ours 0.1, see the
     module docstring)."""
     disturbance_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     """wv of the cosh disturbance penalty (the paper's)."""
-    disturbance_scale: float = costs.YOUBOT_DISTURBANCE_SCALE
+    disturbance_scale: float = YOUBOT_DISTURBANCE_SCALE
     """Multiplier alpha_v^2 of the disturbance penalty gamma alpha_v^2 C(v) (paper: 1e-8)."""
     cosh_elementwise: bool = True
     """Per-wheel cosh terms sum_i cosh(w_i a_i) - 1 (diagonal Hessian) instead of the paper's
@@ -211,13 +214,13 @@ def stage_cost(cfg: TrajOptStageConfig, goal_pose: np.ndarray, gamma: float | No
     No final cost (as in the paper).
     """
     terms = [
-        ("pose", costs.SmoothAbsStateCost(np.asarray(goal_pose, dtype=float), np.asarray(cfg.pose_weights),
-                                          cfg.pose_alpha, (0, 1, 2)), 1.0),
-        ("control", costs.CoshControlCost(math.sqrt(cfg.control_scale), np.asarray(cfg.control_weights),
-                                          elementwise=cfg.cosh_elementwise), 1.0),
+        ("pose", SmoothAbsStateCost(np.asarray(goal_pose, dtype=float), np.asarray(cfg.pose_weights),
+                                    cfg.pose_alpha, (0, 1, 2)), 1.0),
+        ("control", CoshControlCost(math.sqrt(cfg.control_scale), np.asarray(cfg.control_weights),
+                                    elementwise=cfg.cosh_elementwise), 1.0),
     ]
     if gamma is not None:
-        terms.append(("disturbance", costs.DisturbancePenalty(
+        terms.append(("disturbance", DisturbancePenalty(
             float(gamma), "cosh", np.asarray(cfg.disturbance_weights), math.sqrt(cfg.disturbance_scale),
             cfg.cosh_elementwise), 1.0))
     return costs.TrajectoryCost(costs.CostSum(*terms))

@@ -30,14 +30,8 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_info
 
-from gps_idg.maths.dynamics import (
-    DynamicsConfig,
-    DynamicsModel,
-    GaussianMixturePrior,
-    GMMPriorConfig,
-    fit_dynamics,
-    transitions,
-)
+from gps_idg.maths.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics
+from gps_idg.maths.priors import GaussianMixturePrior, GMMPriorConfig, transitions
 from gps_idg.envs import make
 from gps_idg.policies.prior import PolicyPriorConfig, PolicyPriorGMM
 from gps_idg.sampling import NoiseConfig, sample

@@ -125,7 +125,8 @@ def test_monitor_documents_tags(tmp_path):
 
 def _config_classes():
     from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
-    from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig
+    from gps_idg.maths.dynamics import DynamicsConfig
+    from gps_idg.maths.priors import GMMPriorConfig
     from gps_idg.maths.game_cstep import GameCStepConfig
     from gps_idg.loop.configs import AdversaryConfig, DisturbanceConfig, GameConfig, GPSConfig, GuardConfig
     from gps_idg.maths.ilqg import TrajOptConfig

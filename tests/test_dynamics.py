@@ -1,4 +1,5 @@
-"""Tests of gps_idg.maths.dynamics: GMM NIW prior and per-step MAP linear-Gaussian fits."""
+"""Tests of gps_idg.maths.priors and gps_idg.maths.dynamics: GMM NIW prior and per-step MAP
+linear-Gaussian fits."""
 
 from __future__ import annotations
 
@@ -9,19 +10,15 @@ import pytest
 from scipy import stats
 from sklearn.mixture import GaussianMixture
 
-from gps_idg.maths.dynamics import (
-    DynamicsConfig,
-    DynamicsModel,
+from gps_idg.maths.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, fit_initial_state, prediction_error
+from gps_idg.maths.priors import (
     GaussianMixturePrior,
     GMMPrior,
     GMMPriorConfig,
     NIWPrior,
     cluster_count,
     condition_gaussian,
-    fit_dynamics,
-    fit_initial_state,
     niw_map,
-    prediction_error,
     transitions,
 )
 

@@ -7,7 +7,8 @@ import pytest
 
 from gps_idg import sampling
 from gps_idg.maths.cstep import CStepConfig, StepSizeConfig
-from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig, LinearGaussianDynamics
+from gps_idg.maths.dynamics import DynamicsConfig, LinearGaussianDynamics
+from gps_idg.maths.priors import GMMPriorConfig
 from gps_idg.loop.configs import GPSConfig, GuardConfig
 from gps_idg.loop.controllers import LocalControllers
 from gps_idg.loop.faults import diverged

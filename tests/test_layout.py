@@ -25,7 +25,6 @@ MAX_FUNCTION_LINES = 80  # end_lineno - lineno of a def, its docstring included
 LONG_MODULES = {
     # Still over MAX_MODULE_LINES; each is one concept whose split is a later step of issue 15.
     "maths/cstep.py",       # the KL-constrained step: dual search, step-size rule
-    "maths/dynamics.py",    # NIW prior, GMM prior, per-step MAP fit, DynamicsModel
     "maths/game_cstep.py",  # the KL-constrained game step and its dual search
     "maths/kernels.py",     # the numba kernels of the LQR and game backward passes
     "maths/lqr.py",         # TV-LQR backward / forward passes, KL between LG distributions

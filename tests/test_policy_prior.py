@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gps_idg.maths.dynamics import GMMPriorConfig
+from gps_idg.maths.priors import GMMPriorConfig
 from gps_idg.policies.prior import PolicyLinearization, PolicyPriorConfig, PolicyPriorGMM
 
 

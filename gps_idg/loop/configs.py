@@ -14,7 +14,8 @@ from typing import Literal
 
 from gps_idg.config import require
 from gps_idg.maths import cstep as cstep_lib
-from gps_idg.maths.dynamics import DynamicsConfig, GMMPriorConfig
+from gps_idg.maths.dynamics import DynamicsConfig
+from gps_idg.maths.priors import GMMPriorConfig
 from gps_idg.maths.game_cstep import GameCStepConfig
 from gps_idg.maths.linear_gaussian import InitLQRConfig
 from gps_idg.policies.neural_config import PolicyNetConfig, SStepConfig

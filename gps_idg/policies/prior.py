@@ -3,7 +3,7 @@
 MDGPS needs a time-varying linear-Gaussian stand-in for the neural policy around the samples of
 each condition: u_t ~ N(pol_K_t x_t + pol_k_t, pol_S_t). With N (about 5) samples and dX = 26
 the per-step regression of the policy's mean actions on the states is ill-posed, so, exactly as
-for the dynamics (``gps_idg.maths.dynamics``), it is regularised by a normal-inverse-Wishart
+for the dynamics (``gps_idg.maths.priors``), it is regularised by a normal-inverse-Wishart
 prior read off a Gaussian mixture over [x, pi(x)], fitted on the last ``max_samples``
 trajectories of states with the policy's current mean actions at them (GPS's PolicyPriorGMM).
 
@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from gps_idg.maths.dynamics import (
+from gps_idg.maths.priors import (
     GaussianMixturePrior,
     GMMPriorConfig,
     MeanMode,

@@ -217,7 +217,7 @@ def evaluate(config: Any, policy: Any, conditions: Sequence[int], *, noisy_rollo
             clean = sampling.sample_noiseless(envs, controller, adversary=attack)
             if random_disturbance:
                 energy = np.sum(clean.V[:, 0] ** 2, axis=(-1, -2))  # [M] the adversary's attack
-                from gps_idg.stages.trajopt import matched_random_disturbance
+                from gps_idg.stages.trajopt_eval import matched_random_disturbance
 
                 V = np.stack([matched_random_disturbance(np.random.default_rng([seed, RANDOM_STREAM, c]),
                                                          clean.T, envs[0].dV, float(e), RANDOM_SMOOTH)

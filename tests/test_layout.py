@@ -3,7 +3,7 @@
 - `gps_idg.maths` is pure numerics: it imports nothing of the loop, the stages, the envs, the
   policies or the runners, nor torch; `gps_idg.loop` imports no stage.
 - Loading every experiment's config leaves torch, scikit-learn and numba unimported.
-- Modules under `loop/` and `maths/` stay within 500 lines and functions within 80, except the
+- Every module of the package stays within 500 lines and every function within 80, except the
   exact allowlists below (so a listed one that shrinks, or a new one that grows, fails here).
 """
 
@@ -35,20 +35,18 @@ LONG_MODULES = {
 
 LONG_FUNCTIONS = {
     # Still over MAX_FUNCTION_LINES (module path under gps_idg/, qualified name).
-    ("loop/gps.py", "GPS._iteration"),
     ("maths/cstep.py", "kl_constrained_step"),
     ("maths/game_cstep.py", "kl_constrained_game_step"),
     ("maths/idg.py", "game_backward"),
     ("maths/ilqg.py", "_optimise"),
     ("maths/kernels.py", "_game_lanes"),
     ("maths/lqr.py", "lqr_backward"),
-    ("policies/neural.py", "GaussianMLPPolicy.fit"),
-    ("stages/robustness.py", "plot_robustness"),
-    ("stages/robustness.py", "run_sweep"),
-    ("stages/trajopt.py", "run_trajopt"),
 }
 
 HEAVY = ("torch", "sklearn", "numba")
+
+STUDY = ("study", "study_runs", "study_report")
+"""The modules of `python -m gps_idg.study` (above the experiments: nothing below imports them)."""
 
 
 def _modules() -> list[Path]:
@@ -79,7 +77,7 @@ def _under(name: str, packages: tuple[str, ...]) -> bool:
 
 def test_maths_imports_no_loop_stage_env_policy_runner_or_torch():
     forbidden = tuple(f"gps_idg.{p}" for p in ("loop", "stages", "envs", "policies", "config",
-                                                "experiment", "run", "study")) + ("torch",)
+                                                "experiment", "run") + STUDY) + ("torch",)
     bad = {}
     for path in _modules():
         if _name(path).startswith("maths/"):
@@ -92,7 +90,7 @@ def test_maths_imports_no_loop_stage_env_policy_runner_or_torch():
 
 
 def test_loop_imports_no_stage():
-    forbidden = ("gps_idg.stages", "gps_idg.experiment", "gps_idg.run", "gps_idg.study")
+    forbidden = ("gps_idg.stages", "gps_idg.experiment", "gps_idg.run") + tuple(f"gps_idg.{m}" for m in STUDY)
     bad = {_name(p): sorted(n for n in _imports(p) if _under(n, forbidden))
            for p in _modules() if _name(p).startswith("loop/")}
     assert not {k: v for k, v in bad.items() if v}, bad
@@ -119,8 +117,7 @@ def test_loading_every_experiment_config_imports_no_torch_sklearn_or_numba():
 
 
 def test_module_lengths_within_the_limit_or_listed():
-    over = {_name(p) for p in _modules() if _name(p).split("/")[0] in ("loop", "maths")
-            and len(p.read_text().splitlines()) > MAX_MODULE_LINES}
+    over = {_name(p) for p in _modules() if len(p.read_text().splitlines()) > MAX_MODULE_LINES}
     assert over == LONG_MODULES, {"over, not listed": sorted(over - LONG_MODULES),
                                   "listed, no longer over": sorted(LONG_MODULES - over)}
 

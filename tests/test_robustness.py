@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from gps_idg import run
-from gps_idg.stages.robustness import (
+from gps_idg.stages.robustness import RobustnessConfig
+from gps_idg.stages.robustness_report import _jsonable
+from gps_idg.stages.robustness_verdict import (
     Acceptance,
     Censored,
-    RobustnessConfig,
-    _jsonable,
     accepted,
     bisect_gamma_star,
     censored_gamma_star,
@@ -351,7 +351,7 @@ def test_evaluation_over_rollouts_on_the_real_adversary():
     from gps_idg.loop.adversary import Adversary
     from gps_idg.loop.configs import AdversaryConfig
     from gps_idg.loop.disturbance import disturbance_scale
-    from gps_idg.stages.robustness import _frozen_policy, evaluate_rollouts
+    from gps_idg.stages.robustness_gamma import _frozen_policy, evaluate_rollouts
     from gps_idg.policies.neural import GaussianMLPPolicy
     from gps_idg.policies.neural_config import PolicyNetConfig
     from gps_idg.sampling import NoiseConfig
@@ -561,7 +561,7 @@ def test_critical_gamma_is_the_squared_hinf_norm():
 def test_chart_draws_sweeps_without_a_positive_finite_value(cost, effort):
     """A sweep whose costs are all non-finite (every gamma unjudged) or non-positive, with no
     attack of positive effort, still gives a chart (log axes only where there is data for them)."""
-    from gps_idg.stages.robustness import plot_robustness
+    from gps_idg.stages.robustness_report import plot_robustness
 
     rows = [{"gamma": g, "adversary_cost": cost, "policy_cost": cost, "success_rate": 1.0, "accepted": None,
              "status": "nonfinite", "effort": effort, "cost_ratio": cost} for g in (0.01, 1.0, 100.0)]

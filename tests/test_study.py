@@ -19,6 +19,8 @@ from pathlib import Path
 import pytest
 
 from gps_idg import study
+from gps_idg.study_report import CSV_COLUMNS
+from gps_idg.study_runs import read_status
 from gps_idg.monitor import tag_is_documented
 
 from procs import children, alive
@@ -49,7 +51,7 @@ def _rows(path: Path, experiment: str | None = None) -> list[dict]:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     for r in rows:
-        assert set(r) == set(study.CSV_COLUMNS)
+        assert set(r) == set(CSV_COLUMNS)
         r.pop("wall_time_s")
     return [r for r in rows if experiment is None or r["experiment"] == experiment]
 
@@ -77,7 +79,7 @@ def reference(tmp_path_factory) -> dict:
             out = root / "out"
             buf = io.StringIO()
             tic = time.perf_counter()
-            from gps_idg.stages.robustness import FAULT_ENV
+            from gps_idg.stages.robustness_gamma import FAULT_ENV
 
             os.environ[FAULT_ENV] = FAULTS  # inherited by the study's workers
             try:
@@ -229,7 +231,7 @@ def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
     first, second = out / "peg_robust" / "seed0", out / "peg_robust" / "seed1"
     deadline = time.monotonic() + 300
     try:
-        while not (study.read_status(first).get("status") == "done" and (second / "checkpoint.pt").is_file()):
+        while not (read_status(first).get("status") == "done" and (second / "checkpoint.pt").is_file()):
             assert proc.poll() is None, "the study ended before it could be killed"
             assert time.monotonic() < deadline, "timed out waiting for the first run"
             time.sleep(0.02)
@@ -244,7 +246,7 @@ def test_kill_9_then_resume_gives_the_same_study(reference, tmp_path):
     while any(alive(p) for p in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(alive(p) for p in workers), "the study's workers outlive it"
-    assert study.read_status(second)["status"] == "running", "the second run was interrupted"
+    assert read_status(second)["status"] == "running", "the second run was interrupted"
     assert not (out / "study.csv").exists()
     done_before = (first / "results.json").stat().st_mtime_ns
 

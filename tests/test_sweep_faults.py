@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from gps_idg import checkpoint, run, workers
-from gps_idg.stages.robustness import FAULT_ENV, plot_robustness
+from gps_idg.stages.robustness_gamma import FAULT_ENV
+from gps_idg.stages.robustness_report import plot_robustness
 from procs import children, alive, cmdline
 from ci_settings import CI_GPS, CI_SWEEP, sets
 
@@ -165,7 +166,7 @@ def test_failing_and_dying_workers_are_retried_then_marked(policy, reference, tm
     assert table[0]["policy_cost"] == "" and table[0]["accepted"] == ""
     assert (out / "robustness.png").stat().st_size > 10_000
     # the chart marks the failed gammas and says where gamma* comes from
-    from gps_idg.stages.robustness import Censored
+    from gps_idg.stages.robustness_verdict import Censored
 
     star = Censored(res["gamma_star"], res["gamma_star_censored"], res["gamma_star_reason"])
     fig = plot_robustness(res["per_gamma"], res["nominal_cost"], star, note=res["gamma_star_note"])

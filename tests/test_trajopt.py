@@ -17,18 +17,10 @@ import pytest
 from gps_idg import run
 from gps_idg.config import ConfigError, load_experiment
 from gps_idg.monitor import Monitor, tag_is_documented
-from gps_idg.stages.trajopt import (
-    CSV_COLUMNS,
-    PAPER_GAMMAS,
-    TrajOptStageConfig,
-    _make_env,
-    _solve,
-    closed_loop,
-    matched_random_disturbance,
-    run_trajopt,
-    solver_config,
-    stage_cost,
-)
+from gps_idg.stages.trajopt import PAPER_GAMMAS, TrajOptStageConfig, run_trajopt
+from gps_idg.stages.trajopt_eval import closed_loop, matched_random_disturbance
+from gps_idg.stages.trajopt_report import CSV_COLUMNS
+from gps_idg.stages.trajopt_solve import _solve, goal_env, solver_config, stage_cost
 
 ROOT = Path(__file__).resolve().parents[1]
 GAMMAS = (3.0, 0.65)
@@ -160,7 +152,7 @@ def test_nominal_rows_match_the_solver_records(idg_run):
 
 def test_closed_loop_reproduces_the_solver_trajectories():
     cfg = TrajOptStageConfig(**SMALL)
-    env = _make_env(cfg, 1)
+    env = goal_env(cfg, 1)
     plain = _solve({"cfg": cfg, "goal": 1, "gamma": None, "gamma_index": None, "us0": None, "seed": 0})
     game = _solve({"cfg": cfg, "goal": 1, "gamma": 3.0, "gamma_index": 0, "us0": None, "seed": 0})
     p, g = plain["arrays"], game["arrays"]

@@ -42,7 +42,7 @@ from gps_idg.loop.expansion import (
 from gps_idg.loop.faults import (
     _describe, diverged, _fatal, _FAULTS, _merge_samples, NoConditionLeftError, sample_faults,
 )
-from gps_idg.loop.metrics import _jsonable, _mean_finite, _mean_metric, _metrics, rollout_metrics
+from gps_idg.loop.metrics import _jsonable, _mean_finite, _metrics, log_iteration, rollout_metrics
 from gps_idg.loop.state import (
     _accepted_from, _accepted_state, _load_mixture_state, _mixture_state, _policy_from, _policy_state,
     _rng_state, _set_rng_state,
@@ -309,21 +309,11 @@ class GPS:
             return self._iteration()
 
     def _iteration(self) -> dict[str, Any]:
+        """One iteration, the outline of the module docstring; returns its record."""
         itr, cfg, times = self.iteration_index, self.config, {}
         start = tic = time.perf_counter()
-        sampled_from = self.local.controllers
-        on_policy = cfg.sample_on_policy and itr > 0  # the first policy is not trained yet
-        rollout_policy = self.network_controller(self.observation) if on_policy else sampled_from
-        samples = sampling.sample(self.envs, rollout_policy, cfg.num_samples, self.rng, cfg.noise,
-                                  adversary=None if self.adversary is None else bounded(self.adversary, self.bound))
-        W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
-        with np.errstate(all="ignore"):
-            raw_cost = self.total_cost(self.costs, samples).mean(axis=1)
-        clipped_share = samples.clipped_share
-        samples, rejected, reasons = self._guard(samples, W, raw_cost, sampled_from)
-        if rejected.any():
-            W = np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
-            sampled_from = self.accepted["controllers"]
+        samples, sample_cost, clipped_share, rejected, reasons, sampled_from = self._sample(itr)
+        W = self._actions(samples)
         times["sampling"], tic = time.perf_counter() - tic, time.perf_counter()
 
         logs = self.local.fit_dynamics(samples.X_all, W, keep=rejected)
@@ -331,42 +321,19 @@ class GPS:
             raise NoConditionLeftError(itr, [reasons[m] or self.local.failure[m] for m in range(self.M)])
         times["dynamics"], tic = time.perf_counter() - tic, time.perf_counter()
 
-        if self.game:
-            self.penalty = dataclasses.replace(self.penalty, gamma=self.game_gamma(itr))
-        with np.errstate(invalid="ignore", over="ignore"):  # (NaN where a condition has no samples)
-            run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
-            quad = expand_cost(run, fin, samples.X_all, W)
-            Cm, cv, cc = fold_final_cost(quad, self.local.dynamics)
-        sample_cost = raw_cost  # of this iteration's own rollouts, rejected or not
-
+        Cm, cv, cc = self._quadratic_cost(itr, samples, W)
         sstep_logs: dict[str, float] = {}
         times["sstep"] = 0.0
+        reference = sampled_from
         if self.policy is not None:
             tic = time.perf_counter()
             if itr == 0:  # the first policy imitates the initial controllers
                 sstep_logs = self._s_step(samples.X)
             reference = self._linearise_policy(samples.X)
             times["sstep"] += time.perf_counter() - tic
-        else:
-            reference = sampled_from
 
         tic = time.perf_counter()
-        if self.game:  # the step-size rule on the closed loop with this iteration's adversary
-            with np.errstate(invalid="ignore", over="ignore"):
-                dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
-                                                                   self.adversary, self.dU)
-            improvement = self.local.adjust_step(reference, Cm_xu, cv_xu, cc_xu, dynamics=dyn_xu)
-            step_mult = self.local.step_mult.copy()
-            res = self.local.game_step(reference, Cm, cv, self.game_cstep, adversary=self.adversary)
-            self.adversary = res.adversary
-        else:
-            improvement = self.local.adjust_step(reference, Cm, cv, cc)
-            step_mult = self.local.step_mult.copy()
-            res = self.local.c_step(reference, Cm, cv)
-        if rejected.any():  # the rejected conditions keep the controllers of their last accepted samples
-            self.local.reject(rejected, self.accepted["controllers"])
-            if self.game:
-                self.adversary = _select(rejected, self.accepted["adversary"], self.adversary)
+        res, step_mult, improvement = self._c_step(reference, Cm, cv, cc, rejected)
         times["cstep"] = time.perf_counter() - tic
 
         if self.policy is not None:
@@ -404,53 +371,70 @@ class GPS:
         if improvement:
             record["predicted_improvement"] = improvement["predicted"]
             record["actual_improvement"] = improvement["actual"]
-        self._log(record, times, logs, sstep_logs)
+        if self.monitor is not None:
+            log_iteration(self.monitor, record, times, logs, sstep_logs, with_policy=self.policy is not None)
         self.history.append(_jsonable(record))
         self.iteration_index += 1
         return record
 
-    def _log(self, record: dict, times: dict, logs: dict, sstep_logs: dict) -> None:
-        if self.monitor is None:
-            return
-        itr = record["iteration"]
-        scalars = {f"time/{k}": v for k, v in times.items()}
-        scalars.update(logs)
-        scalars.update(sstep_logs)
-        scalars["cost/mean"] = record["cost_mean"]
-        scalars["cstep/dual_iterations"] = float(np.mean(record["dual_iterations"]))
-        for m in range(self.M):
-            scalars[f"cost/condition_{m}"] = record["cost_per_condition"][m]
-            scalars[f"cstep/kl_condition_{m}"] = record["kl"][m]
-            scalars[f"cstep/epsilon_condition_{m}"] = record["epsilon"][m]
-            scalars[f"cstep/eta_condition_{m}"] = record["eta"][m]
-            scalars[f"cstep/step_mult_condition_{m}"] = record["step_mult"][m]
-            if "predicted_improvement" in record:
-                scalars[f"cost/predicted_improvement_{m}"] = record["predicted_improvement"][m]
-                scalars[f"cost/actual_improvement_{m}"] = record["actual_improvement"][m]
-        scalars["guard/rejected"] = float(np.sum(record["rejected"]))
-        scalars["guard/clipped_share"] = float(np.mean(record["clipped_share"]))
-        for m in range(self.M):
-            scalars[f"guard/rejected_condition_{m}"] = float(record["rejected"][m])
-        if "local_success" in record:
-            scalars["eval/local_success_rate"] = float(np.mean(record["local_success"]))
-        if "train_success_noisy" in record:
-            scalars["eval/train_success_rate_noisy"] = float(np.mean(record["train_success_noisy"]))
-        if "heldout_success_noisy" in record:
-            scalars["eval/heldout_success_rate_noisy"] = _mean_metric(record["heldout_success_noisy"])
-        if "train_success" in record:
-            scalars["eval/train_success_rate"] = float(np.mean(record["train_success"]))
-            scalars["eval/train_final_distance"] = float(np.mean(record["train_final_distance"]))
-            for m in range(self.M):
-                scalars[f"eval/final_distance_condition_{m}"] = record["train_final_distance"][m]
-            if self.policy is not None:
-                for m in range(self.M):
-                    scalars[f"policy/cost_condition_{m}"] = record["train_cost"][m]
-                scalars["policy/cost_mean"] = float(np.mean(record["train_cost"]))
-        if "heldout_success" in record:
-            scalars["eval/heldout_success_rate"] = _mean_metric(record["heldout_success"])
-            scalars["eval/heldout_final_distance"] = _mean_metric(record["heldout_final_distance"])
-        self.monitor.scalars({k: v for k, v in scalars.items() if v is not None}, itr)
-        self.monitor.flush()
+    def _actions(self, samples: sampling.Samples) -> np.ndarray:
+        """What the dynamics are fitted over besides x: u, or w = [u; v] in the game."""
+        return np.concatenate([samples.U, samples.V], axis=-1) if self.game else samples.U
+
+    def _sample(self, itr: int) -> tuple[sampling.Samples, np.ndarray, np.ndarray, np.ndarray, list[str],
+                                         LinearGaussianPolicy]:
+        """Roll out the local controllers (or, on-policy, the network) with the adversary, and pass
+        the samples through the guard (`_guard`). Returns the samples to learn from, the mean
+        cost [M] and clipped share of this iteration's own rollouts, the rejected mask, the
+        reasons and the controllers the samples to learn from came from."""
+        cfg = self.config
+        sampled_from = self.local.controllers
+        on_policy = cfg.sample_on_policy and itr > 0  # the first policy is not trained yet
+        rollout_policy = self.network_controller(self.observation) if on_policy else sampled_from
+        samples = sampling.sample(self.envs, rollout_policy, cfg.num_samples, self.rng, cfg.noise,
+                                  adversary=None if self.adversary is None else bounded(self.adversary, self.bound))
+        with np.errstate(all="ignore"):
+            raw_cost = self.total_cost(self.costs, samples).mean(axis=1)
+        clipped_share = samples.clipped_share
+        samples, rejected, reasons = self._guard(samples, self._actions(samples), raw_cost, sampled_from)
+        if rejected.any():
+            sampled_from = self.accepted["controllers"]
+        return samples, raw_cost, clipped_share, rejected, reasons, sampled_from
+
+    def _quadratic_cost(self, itr: int, samples: sampling.Samples, W: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The task cost's quadratic model around the samples (in the game with this iteration's
+        gamma), its final step folded in through the fitted dynamics: (Cm, cv, cc)."""
+        if self.game:
+            self.penalty = dataclasses.replace(self.penalty, gamma=self.game_gamma(itr))
+        with np.errstate(invalid="ignore", over="ignore"):  # (NaN where a condition has no samples)
+            run, fin = self._cost(self.costs, samples.X_all, samples.U, samples.V if self.game else None)
+            quad = expand_cost(run, fin, samples.X_all, W)
+            return fold_final_cost(quad, self.local.dynamics)
+
+    def _c_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray, cc: np.ndarray,
+                rejected: np.ndarray) -> tuple[Any, np.ndarray, dict]:
+        """The step-size rule, then the KL-constrained step (the game's, on the closed loop with
+        this iteration's adversary, in mdgps_idg); the rejected conditions keep the controllers
+        of their last accepted samples. Returns the step's result, the step multipliers it used
+        and the predicted and actual improvements (empty on the first iteration)."""
+        if self.game:
+            with np.errstate(invalid="ignore", over="ignore"):
+                dyn_xu, Cm_xu, cv_xu, cc_xu = substitute_adversary(self.local.dynamics, Cm, cv, cc,
+                                                                   self.adversary, self.dU)
+            improvement = self.local.adjust_step(reference, Cm_xu, cv_xu, cc_xu, dynamics=dyn_xu)
+            step_mult = self.local.step_mult.copy()
+            res = self.local.game_step(reference, Cm, cv, self.game_cstep, adversary=self.adversary)
+            self.adversary = res.adversary
+        else:
+            improvement = self.local.adjust_step(reference, Cm, cv, cc)
+            step_mult = self.local.step_mult.copy()
+            res = self.local.c_step(reference, Cm, cv)
+        if rejected.any():
+            self.local.reject(rejected, self.accepted["controllers"])
+            if self.game:
+                self.adversary = _select(rejected, self.accepted["adversary"], self.adversary)
+        return res, step_mult, improvement
 
     # ---------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict:

@@ -298,13 +298,37 @@ class GaussianMLPPolicy(nn.Module):
             self.obs_mean.copy_(torch.from_numpy(X.mean(axis=0)).float())
             self.obs_std.copy_(torch.from_numpy(np.maximum(X.std(axis=0), 1e-3)).float())
             self.normaliser_set.fill_(True)
+        losses, final, seconds = self._train(*self._training_tensors(X, mu, prc, wt), seed, config)
 
-        # Everything the loop touches is precomputed: normalised states, folded precisions, and the
-        # minibatch order, gathered in chunks.
+        A = (prc.sum(axis=0) + 2.0 * n * config.ent_reg * np.ones((dU, dU))) / wt.sum()
+        var = 1.0 / np.diag(A)
+        self.var.copy_(torch.from_numpy(var))
+        return SStepResult(
+            losses=losses.numpy().astype(np.float64), final_loss=final, var=var, seconds=seconds
+        )
+
+    def _training_tensors(self, X: np.ndarray, mu: np.ndarray, prc: np.ndarray, wt: np.ndarray
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the training loop touches, precomputed in float32: the normalised states [n, dX],
+        the targets [n, dU] and the weighted, symmetrised precisions [n, dU, dU]."""
         Xt = ((torch.from_numpy(X).float() - self.obs_mean) / self.obs_std).contiguous()
         Ut = torch.from_numpy(mu).float()
         Pw = wt[:, None, None] * prc
         Pt = torch.from_numpy(0.5 * (Pw + np.swapaxes(Pw, -1, -2))).float()
+        return Xt, Ut, Pt
+
+    def _train(self, Xt: torch.Tensor, Ut: torch.Tensor, Pt: torch.Tensor, seed: int, config: SStepConfig
+               ) -> tuple[torch.Tensor, float, float]:
+        """`config.iterations` Adam steps on minibatches of the training tensors; returns the
+        mean loss per `loss_every` window, the final weighted loss over all data and the wall
+        time of the loop.
+
+        The minibatch order (permutations of the data from a torch.Generator seeded by `seed`)
+        is drawn up front and gathered in chunks; the gradients are written by hand (the network
+        is a plain ReLU MLP; ``minibatch_loss_and_grad`` is checked against autograd in the
+        tests): 2.5x faster than autograd for this tiny net.
+        """
+        n = Xt.shape[0]
         bs = int(config.batch_size)
         iters = int(config.iterations)
         gen = torch.Generator().manual_seed(int(seed))
@@ -312,8 +336,6 @@ class GaussianMLPPolicy(nn.Module):
         order = torch.cat([torch.randperm(n, generator=gen) for _ in range(n_perm)])[: iters * bs]
         order = order.view(iters, bs)
 
-        # Gradients by hand (the network is a plain ReLU MLP; ``minibatch_loss_and_grad`` is
-        # checked against autograd in the tests): 2.5x faster than autograd for this tiny net.
         linears = self._linears()
         params = [p for layer in linears for p in (layer.weight, layer.bias)]
         for p in params:
@@ -339,11 +361,4 @@ class GaussianMLPPolicy(nn.Module):
             final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * n))
         for p in params:
             p.grad = None
-        seconds = time.perf_counter() - start
-
-        A = (prc.sum(axis=0) + 2.0 * n * config.ent_reg * np.ones((dU, dU))) / wt.sum()
-        var = 1.0 / np.diag(A)
-        self.var.copy_(torch.from_numpy(var))
-        return SStepResult(
-            losses=losses.numpy().astype(np.float64), final_loss=final, var=var, seconds=seconds
-        )
+        return losses, final, time.perf_counter() - start

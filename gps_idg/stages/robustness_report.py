@@ -181,6 +181,7 @@ def write_sweep_report(run_dir: Path, monitor: Any, title: str, outcome: SweepOu
 
 def _log_sweep(monitor: Any, outcome: SweepOutcome) -> None:
     """The per-gamma scalars and each gamma's adversary training curve (finite values only)."""
+    done = outcome.done
     for i, r in enumerate(outcome.rows):
         scalars = {
             "robustness/adversary_objective": r["adversary_objective"],
@@ -193,7 +194,6 @@ def _log_sweep(monitor: Any, outcome: SweepOutcome) -> None:
         }
         monitor.scalars({k: v for k, v in scalars.items() if v is not None and math.isfinite(v)}, i)
         label = f"{r['gamma']:g}"
-        done = outcome.done
         for j, h in enumerate(done[r["gamma"]]["history"] if r["gamma"] in done else []):
             monitor.scalars({k: v for k, v in {
                 f"adversary_{label}/objective": _mean(h["sample_objective"]),

@@ -247,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         if tasks:
             try:
                 records, stats = execute(tasks, plan.total, jobs, args.ray, progress=not args.quiet,
-                                         final=functools.partial(write_outputs, plan.out))
+                                         final=(functools.partial(write_outputs, plan.out, "tables"),
+                                                functools.partial(write_outputs, plan.out, "figure")))
             except KeyboardInterrupt:
                 print(f"interrupted: continue with --resume --out {plan.out}", file=sys.stderr)
                 return 130

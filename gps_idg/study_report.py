@@ -310,7 +310,9 @@ def plot_study(records: list[dict], names: list[str], stats: dict | None = None)
         if ax.lines:
             ax.legend(fontsize=7, loc="best")
     fig.suptitle("study: median over seeds, band = interquartile range")
-    fig.tight_layout()
+    # Fixed margins: tight_layout measured every tick label (a draw of its own, about a third of
+    # the figure's time) for a layout that does not change with the data.
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.09, top=0.91, wspace=0.28, hspace=0.42)
     return fig
 
 
@@ -319,26 +321,49 @@ def plot_study(records: list[dict], names: list[str], stats: dict | None = None)
 # --------------------------------------------------------------------------------------------
 
 
-def write_outputs(out: Path) -> tuple[list[dict], dict]:
-    """study.csv, study.json, study.png and tb/ of the study in `out`; returns (records, aggregates)."""
+def gamma_star_medians(records: list[dict], spec: dict) -> dict:
+    """The `stats` that `plot_study` reads (each experiment's gamma* summary) without the other
+    metrics' bootstrap intervals: what the figure needs when it is drawn beside `aggregate`."""
+    from gps_idg import study_stats as st
+
+    experiments = {}
+    for name in (e["name"] for e in spec["experiments"]):
+        done = [r for r in records if r["experiment"] == name and r["status"] == "done"]
+        values, censoring = _metric_values(done, "gamma_star")
+        if any(v is not None for v in values):
+            experiments[name] = {"metrics": {"gamma_star": st.summarise_censored(values, censoring, log=True)}}
+    return {"experiments": experiments}
+
+
+def write_outputs(out: Path, part: str = "all") -> tuple[list[dict], dict] | None:
+    """study.csv, study.json, study.png and tb/ of the study in `out`; returns (records, aggregates).
+
+    `part` splits the work in two for two workers (the local backend with `--jobs` >= 2 runs them
+    at once): "tables" writes study.csv and study.json and returns (records, aggregates);
+    "figure" draws study.png and the TensorBoard image and returns None; "all" does both.
+    """
     from gps_idg import checkpoint
     from gps_idg.media import save_figure
     from gps_idg.monitor import Monitor
     from gps_idg.stages.report import write_csv
 
     records, spec = collect(out)
-    stats = aggregate(records, spec)
-    write_csv(out / "study.csv", CSV_COLUMNS, records)
-    checkpoint.atomic_write_json(out / "study.json", stats)
-    names = [e["name"] for e in spec["experiments"]]
-    fig = plot_study(records, names, stats)
-    tb = out / "tb"
-    for old in tb.glob("events.out.tfevents.*"):
-        old.unlink()  # the figures of an earlier report
-    monitor = Monitor(tb)
-    save_figure(fig, out / "study.png", monitor, "study/summary")  # drawn once, for the file and TB
-    monitor.close()
-    return records, stats
+    result = None
+    if part in ("all", "tables"):
+        stats = aggregate(records, spec)
+        write_csv(out / "study.csv", CSV_COLUMNS, records)
+        checkpoint.atomic_write_json(out / "study.json", stats)
+        result = records, stats
+    if part in ("all", "figure"):
+        names = [e["name"] for e in spec["experiments"]]
+        fig = plot_study(records, names, result[1] if result else gamma_star_medians(records, spec))
+        tb = out / "tb"
+        for old in tb.glob("events.out.tfevents.*"):
+            old.unlink()  # the figures of an earlier report
+        monitor = Monitor(tb)
+        save_figure(fig, out / "study.png", monitor, "study/summary")  # drawn once, for the file and TB
+        monitor.close()
+    return result
 
 
 def _fmt(summary: dict | None, key: str = "median") -> str:

@@ -17,7 +17,7 @@ import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from gps_idg.config import ConfigError
 from gps_idg.errors import describe_error
@@ -179,13 +179,14 @@ def _work(payload: Any) -> Any:
 
 
 def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Callable,
-               final: Callable | None = None):
+               final: Sequence[Callable] = ()):
     """Run `tasks` on local spawn workers (`workers.Pool`: they die with the study, and a run
-    whose worker dies costs only that run); then `final()` on one of them (None if no `final`).
+    whose worker dies costs only that run); then the `final` parts on them, at once where there
+    are two workers; returns what the first part returned (None without `final`).
 
-    `final` (the study's aggregation) runs in a worker because the workers have already imported
-    torch, scipy and matplotlib: done in this process it would pay those imports again, seconds
-    that `--jobs` cannot shorten.
+    `final` (the study's aggregation: the tables and the figure) runs in the workers because they
+    have already imported torch, scipy and matplotlib: done in this process it would pay those
+    imports again, seconds that `--jobs` cannot shorten; split in two parts, two workers halve it.
     """
     from gps_idg.workers import Pool
 
@@ -197,12 +198,10 @@ def _run_local(tasks: list[RunTask], jobs: int, on_done: Callable, on_poll: Call
                 status = _failed_status(tasks[i], outcome.error)
             on_done(tasks[i], status)
             on_poll()
-        if final is None:
-            return None
-        ((_, outcome),) = list(pool.map([final]))
-    if outcome.ok:
-        return outcome.value
-    return final()  # its worker died (the error repeats here, with a traceback, if it is real)
+        outcomes = dict(pool.map(list(final)))
+    # a part whose worker died runs here (its error repeats, with a traceback, if it is real)
+    values = [outcomes[i].value if outcomes[i].ok else part() for i, part in enumerate(final)]
+    return values[0] if values else None
 
 
 def _run_ray(tasks: list[RunTask], jobs: int, address: str, on_done: Callable, on_poll: Callable) -> None:
@@ -237,9 +236,10 @@ def _run_ray(tasks: list[RunTask], jobs: int, address: str, on_done: Callable, o
 
 
 def execute(tasks: list[RunTask], total: int, jobs: int, ray_address: str | None, progress: bool,
-            final: Callable | None = None):
+            final: Sequence[Callable] = ()):
     """Run `tasks` with a progress bar over the study's runs (and the running runs' stages), then
-    `final()` (locally: in a worker process, see `_run_local`); returns what `final` returned."""
+    each of the `final` parts (locally: in the worker processes, see `_run_local`); returns what
+    the first part returned."""
     from tqdm.auto import tqdm
 
     bar = tqdm(total=total, initial=total - len(tasks), desc="study", unit="run", disable=not progress,
@@ -266,4 +266,5 @@ def execute(tasks: list[RunTask], total: int, jobs: int, ray_address: str | None
         _run_ray(tasks, jobs, ray_address, on_done, on_poll)
     finally:
         bar.close()
-    return final() if final is not None else None
+    values = [part() for part in final]
+    return values[0] if values else None

@@ -287,6 +287,8 @@ def test_report_reaggregates_without_running(reference, tmp_path, capsys):
     assert (copy / "study.csv").read_text() == (reference["out"] / "study.csv").read_text()
     assert json.loads((copy / "study.json").read_text()) == json.loads((reference["out"] / "study.json").read_text())
     assert (copy / "study.png").is_file() and len(list((copy / "tb").glob("events.out.tfevents.*"))) == 1
+    assert (copy / "study.png").read_bytes() == (reference["out"] / "study.png").read_bytes(), \
+        "the figure the study drew in a worker beside the tables (--jobs 2) is the one --report draws"
     assert {p: p.stat().st_mtime_ns for p in copy.glob("*/seed*/**/*") if p.is_file()} == runs, \
         "--report runs nothing"
 

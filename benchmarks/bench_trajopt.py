@@ -4,7 +4,8 @@
     python benchmarks/bench_trajopt.py --youbot     # also iLQG / iDG iteration counts on the youBot
 
 Our passes run with the default compiled backend (the numba kernels of
-``gps_idg.maths.kernels``) and, for reference, the numpy backend. Problems are random
+``gps_idg.maths.kernels``), checked against the readable reference backend (untimed: it is a
+Python loop over problems and steps, written to be read). Problems are random
 time-varying LQ problems (seeded) at three sizes: the peg (dX = 26, dU = 7,
 T = 100), the youBot (dX = 6, dU = 4, T = 150) and the size crocoddyl was first measured at
 (dX = 14, dU = 7, T = 100); the game adds dV = dU disturbance inputs. Each timing is the best over
@@ -140,14 +141,12 @@ def bench_backward(calls: int, repeats: int) -> None:
         fns = {
             "lqr_1": lambda: lqr_backward(one["Fm"], one["fv"], one["Cm"], one["cv"]),
             "lqr_32": lambda: lqr_backward(p.Fm, p.fv, p.Cm, p.cv),
-            "np_lqr_32": lambda: lqr_backward(p.Fm, p.fv, p.Cm, p.cv, backend="numpy"),
             "game_1": lambda: game_backward(one["Fg"], one["fv"], one["Cg"], one["cg"], dU),
             "game_32": lambda: game_backward(p.Fg, p.fv, p.Cg, p.cg, dU),
-            "np_game_32": lambda: game_backward(p.Fg, p.fv, p.Cg, p.cg, dU, backend="numpy"),
         }
-        ref = lqr_backward(p.Fm, p.fv, p.Cm, p.cv, backend="numpy")
-        gref = game_backward(p.Fg, p.fv, p.Cg, p.cg, dU, backend="numpy")
-        backends = (f"compiled vs numpy: max |K| diff {np.abs(lq_check.K - ref.K).max():.1e}, "
+        ref = lqr_backward(p.Fm, p.fv, p.Cm, p.cv, backend="reference")
+        gref = game_backward(p.Fg, p.fv, p.Cg, p.cg, dU, backend="reference")
+        backends = (f"compiled vs reference: max |K| diff {np.abs(lq_check.K - ref.K).max():.1e}, "
                     f"game {np.abs(game_check.K - gref.K).max():.1e}")
         agree = ""
         if have_croc:
@@ -161,23 +160,22 @@ def bench_backward(calls: int, repeats: int) -> None:
         rows.append((name, dX, dU, T, t, agree + "; " + backends if agree else backends))
 
     print(f"\nbackward passes, ms per problem (a batch of {BATCH} divided by {BATCH}); best of "
-          f"{repeats} x {calls} calls, 1 BLAS thread; compiled backend unless marked numpy")
-    head = (f"{'size':9s} {'dX':>3s} {'dU':>3s} {'T':>4s} | {'lqr 1':>7s} {'lqr 32':>7s} "
-            f"{'numpy':>7s} | {'game 1':>7s} {'game 32':>7s} {'numpy':>7s} | {'croc 1':>7s} | "
+          f"{repeats} x {calls} calls, 1 BLAS thread; compiled backend")
+    head = (f"{'size':9s} {'dX':>3s} {'dU':>3s} {'T':>4s} | {'lqr 1':>7s} {'lqr 32':>7s} | "
+            f"{'game 1':>7s} {'game 32':>7s} | {'croc 1':>7s} | "
             f"{'lqr32/croc':>10s} {'lqr1/croc':>9s} {'game32/croc':>11s}")
     print(head)
     print("-" * len(head))
     for name, dX, dU, T, t, agree in rows:
         ms = {k: v * 1e3 for k, v in t.items()}
-        for k in ("lqr_32", "np_lqr_32", "game_32", "np_game_32"):
+        for k in ("lqr_32", "game_32"):
             ms[k] /= BATCH
         croc = ms.get("croc_1")
         ratio = (f"{ms['lqr_32'] / croc:10.2f} {ms['lqr_1'] / croc:9.2f} "
                  f"{ms['game_32'] / croc:11.2f}" if croc else f"{'-':>10s} {'-':>9s} {'-':>11s}")
         croc_s = f"{croc:7.3f}" if croc else f"{'-':>7s}"
-        print(f"{name:9s} {dX:3d} {dU:3d} {T:4d} | {ms['lqr_1']:7.3f} {ms['lqr_32']:7.3f} "
-              f"{ms['np_lqr_32']:7.3f} | {ms['game_1']:7.3f} {ms['game_32']:7.3f} "
-              f"{ms['np_game_32']:7.3f} | {croc_s} | {ratio}")
+        print(f"{name:9s} {dX:3d} {dU:3d} {T:4d} | {ms['lqr_1']:7.3f} {ms['lqr_32']:7.3f} | "
+              f"{ms['game_1']:7.3f} {ms['game_32']:7.3f} | {croc_s} | {ratio}")
     for name, *_, agree in rows:
         print(f"  {name}: {agree}")
 

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
+from gps_idg.maths import reference
+from gps_idg.maths.backward import BACKENDS
 from gps_idg.maths.idg import closed_loop_hinf_sq, critical_gamma, game_backward
 from gps_idg.maths.lqr import lqr_backward
 
@@ -23,34 +25,6 @@ def random_game(rng, lead, T, dX, dU, dV, gamma, scale=0.3):
     return Fm, fv, Cm, cv
 
 
-def reference_game(Fm, fv, Cm, cv, dU):
-    """Slow, readable per-step joint-control recursion with explicit Schur complements."""
-    T, dX, dZ = Fm.shape
-    Vxx, Vx = np.zeros((dX, dX)), np.zeros(dX)
-    gains = []
-    for t in reversed(range(T)):
-        Q = Cm[t] + Fm[t].T @ Vxx @ Fm[t]
-        q = cv[t] + Fm[t].T @ (Vx + Vxx @ fv[t])
-        u, v, x = slice(dX, dX + dU), slice(dX + dU, dZ), slice(0, dX)
-        Quu, Quv, Qvv = Q[u, u], Q[u, v], Q[v, v]
-        Su = Quu - Quv @ np.linalg.solve(Qvv, Quv.T)
-        Sv = Qvv - Quv.T @ np.linalg.solve(Quu, Quv)
-        assert np.linalg.eigvalsh(Quu).min() > 0 and np.linalg.eigvalsh(Qvv).max() < 0
-        Ku = -np.linalg.solve(Su, Q[u, x] - Quv @ np.linalg.solve(Qvv, Q[v, x]))
-        ku = -np.linalg.solve(Su, q[u] - Quv @ np.linalg.solve(Qvv, q[v]))
-        Kv = -np.linalg.solve(Sv, Q[v, x] - Quv.T @ np.linalg.solve(Quu, Q[u, x]))
-        kv = -np.linalg.solve(Sv, q[v] - Quv.T @ np.linalg.solve(Quu, q[u]))
-        # Full value recursion, block by block.
-        Qux, Qvx = Q[u, x], Q[v, x]
-        Vxx = (Q[x, x] + Ku.T @ Quu @ Ku + Kv.T @ Qvv @ Kv + Ku.T @ Qux + Qux.T @ Ku
-               + Kv.T @ Qvx + Qvx.T @ Kv + Ku.T @ Quv @ Kv + Kv.T @ Quv.T @ Ku)
-        Vxx = 0.5 * (Vxx + Vxx.T)
-        Vx = (q[x] + Ku.T @ q[u] + Kv.T @ q[v] + Ku.T @ Quu @ ku + Kv.T @ Qvv @ kv
-              + Qux.T @ ku + Qvx.T @ kv + Ku.T @ Quv @ kv + Kv.T @ Quv.T @ ku)
-        gains.append((Ku, ku, Kv, kv, Vxx, Vx))
-    return [np.stack(a[::-1]) for a in zip(*gains)]
-
-
 def rollout(Fm, fv, Cm, cv, policy, x0):
     """Cost of a rollout where policy(t, x) returns the joint action [u; v]."""
     x, J = x0, 0.0
@@ -61,16 +35,29 @@ def rollout(Fm, fv, Cm, cv, policy, x0):
     return J
 
 
-def test_matches_reference_schur_recursion():
+def test_matches_the_reference_and_the_schur_formulas():
+    """The compiled pass (elimination) against the reference (the joint stationarity system),
+    and both against the explicit Schur-complement formulas of docs/idg.md at every step."""
     rng = np.random.default_rng(0)
-    Fm, fv, Cm, cv = random_game(rng, (), 25, 5, 3, 2, gamma=5.0)
-    res = game_backward(Fm, fv, Cm, cv, 3)
+    dX, dU = 5, 3
+    Fm, fv, Cm, cv = random_game(rng, (), 25, dX, dU, 2, gamma=5.0)
+    res = game_backward(Fm, fv, Cm, cv, dU)
     assert res.bounded_all
-    Ku, ku, Kv, kv, Vxx, Vx = reference_game(Fm, fv, Cm, cv, 3)
-    for name, ref in (("Ku", Ku), ("ku", ku), ("Kv", Kv), ("kv", kv)):
-        np.testing.assert_allclose(getattr(res, name), ref, atol=1e-9)
-    np.testing.assert_allclose(res.Vxx[:-1], Vxx, atol=1e-9)
-    np.testing.assert_allclose(res.Vx[:-1], Vx, atol=1e-9)
+    ref = reference.backward_pass(Fm, fv, Cm, cv, dU)
+    assert ref.u_ok.all() and ref.v_ok.all() and ref.solved.all()
+    np.testing.assert_allclose(res.K, ref.K, atol=1e-9)
+    np.testing.assert_allclose(res.k, ref.k, atol=1e-9)
+    np.testing.assert_allclose(res.Vxx, ref.Vxx, atol=1e-9)
+    np.testing.assert_allclose(res.Vx, ref.Vx, atol=1e-9)
+    x, u, v = slice(0, dX), slice(dX, dX + dU), slice(dX + dU, None)
+    for t, (Q, q) in enumerate(zip(res.Qtt, res.Qt)):
+        Quu, Quv, Qvv = Q[u, u], Q[u, v], Q[v, v]
+        Su = Quu - Quv @ np.linalg.solve(Qvv, Quv.T)
+        Sv = Qvv - Quv.T @ np.linalg.solve(Quu, Quv)
+        Ru = np.c_[Q[u, x], q[u]] - Quv @ np.linalg.solve(Qvv, np.c_[Q[v, x], q[v]])
+        Rv = np.c_[Q[v, x], q[v]] - Quv.T @ np.linalg.solve(Quu, np.c_[Q[u, x], q[u]])
+        np.testing.assert_allclose(np.c_[res.Ku[t], res.ku[t]], -np.linalg.solve(Su, Ru), atol=1e-9)
+        np.testing.assert_allclose(np.c_[res.Kv[t], res.kv[t]], -np.linalg.solve(Sv, Rv), atol=1e-9)
 
 
 def test_saddle_inequalities_and_value():
@@ -194,7 +181,7 @@ def test_shape_errors():
         critical_gamma(*lti_example(), 10, bracket=(1e3, 1e4))
 
 
-@pytest.mark.parametrize("backend", ["compiled", "numpy"])
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("B", [2, 9])  # rows and lanes layouts of the compiled pass
 def test_saddle_flags_are_those_of_the_unregularised_game(backend, B):
     """One step, Q_vv = diag(+0.05, -1) in problem 1: that game has no saddle. mu_v = 0.1 makes

@@ -1,7 +1,7 @@
-"""The compiled backward passes (gps_idg.maths.kernels) against the numpy reference.
+"""The compiled backward passes (gps_idg.maths.kernels) against the readable reference.
 
-Every case runs through the public ``lqr_backward`` / ``game_backward`` with both backends, in
-both kernel layouts (rows: small batches or large states; lanes: batches of small problems),
+Every case runs through the public ``lqr_backward`` / ``game_backward`` with both backends (the
+compiled kernels and ``gps_idg.maths.reference``), in both kernel layouts (rows: small batches or large states; lanes: batches of small problems),
 including padded lane groups, several groups, failing factorisations in single lanes,
 regularisation, terminal values and batch axes.
 """
@@ -49,12 +49,12 @@ def assert_same(a, b, fields, rtol=1e-10):
 @pytest.mark.parametrize("B, dX, dU", [(1, 3, 2), (5, 4, 3), (8, 6, 4), (33, 5, 2), (9, 13, 3),
                                        (3, 21, 4), (12, 22, 5)])
 @pytest.mark.parametrize("reg", [0.0, 0.3])
-def test_lqr_compiled_matches_numpy(B, dX, dU, reg):
+def test_lqr_compiled_matches_reference(B, dX, dU, reg):
     rng = np.random.default_rng(B * 100 + dX)
     Fm, fv, Cm, cv = random_problem(rng, (B,), 7, dX, dU)
     Vf = rng.normal(size=(dX, dX))
     kw = dict(reg=reg, Vxx_final=Vf @ Vf.T, Vx_final=rng.normal(size=dX))
-    ref = lqr_backward(Fm, fv, Cm, cv, backend="numpy", **kw)
+    ref = lqr_backward(Fm, fv, Cm, cv, backend="reference", **kw)
     res = lqr_backward(Fm, fv, Cm, cv, **kw)
     assert ref.pd_ok.all()
     assert_same(res, ref, LQR_FIELDS)
@@ -64,11 +64,11 @@ def test_lqr_compiled_matches_numpy(B, dX, dU, reg):
                                            (35, 3, 1, 2), (9, 13, 2, 2), (2, 14, 3, 3),
                                            (10, 20, 2, 2)])
 @pytest.mark.parametrize("mu", [0.0, 0.2])
-def test_game_compiled_matches_numpy(B, dX, dU, dV, mu):
+def test_game_compiled_matches_reference(B, dX, dU, dV, mu):
     rng = np.random.default_rng(B * 100 + dX + 7)
     Fm, fv, Cm, cv = random_problem(rng, (B,), 6, dX, dU + dV, game_dU=dU, gamma=80.0)
     kw = dict(mu_u=mu, mu_v=1.5 * mu, Vxx_final=np.eye(dX), Vx_final=rng.normal(size=dX))
-    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy", **kw)
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="reference", **kw)
     res = game_backward(Fm, fv, Cm, cv, dU, **kw)
     assert ref.bounded_all.all()
     assert_same(res, ref, GAME_FIELDS)
@@ -77,16 +77,16 @@ def test_game_compiled_matches_numpy(B, dX, dU, dV, mu):
 @pytest.mark.parametrize("B", [2, 16])  # rows and lanes
 def test_failing_steps_are_masked_per_problem(B):
     """One problem with an indefinite Q_uu at one step, one with NaN input; the others are
-    untouched. A NaN pivot fails here (numpy's LAPACK lets it through, so the NaN problem is
-    compared on its flags only)."""
+    untouched. A NaN pivot fails, in the kernels and in the reference (numpy's LAPACK lets it
+    through; the reference checks that the factor is finite)."""
     rng = np.random.default_rng(11)
     dX, dU, T = 4, 3, 6
     Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dU)
     Cm[0, 3, dX:, dX:] = -50.0 * np.eye(dU)
     Fm[-1, 1, 0, 0] = np.nan
-    ref = lqr_backward(Fm, fv, Cm, cv, backend="numpy")
+    ref = lqr_backward(Fm, fv, Cm, cv, backend="reference")
     res = lqr_backward(Fm, fv, Cm, cv)
-    np.testing.assert_array_equal(res.pd[:-1], ref.pd[:-1])
+    np.testing.assert_array_equal(res.pd, ref.pd)
     assert not res.pd[0, 3] and res.pd[0, 4]
     assert not res.pd[-1, 0] and res.pd[-1, 1:].all()  # NaN enters Q_uu only at t = 0
     assert res.pd_ok.sum() == B - 2
@@ -109,7 +109,7 @@ def test_game_unbounded_problem_masked_alone(B):
     dX, dU, dV, T = 3, 2, 2, 8
     Fm, fv, Cm, cv = random_problem(rng, (B,), T, dX, dU + dV, game_dU=dU, gamma=30.0)
     Cm[1, :, dX + dU:, dX + dU:] = -1e-4 * np.eye(dV)  # adversary nearly free: unbounded
-    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy")
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="reference")
     res = game_backward(Fm, fv, Cm, cv, dU)
     np.testing.assert_array_equal(res.u_ok, ref.u_ok)
     np.testing.assert_array_equal(res.v_ok, ref.v_ok)
@@ -138,7 +138,7 @@ def test_batch_axes_and_broadcasting():
     Fm, fv, Cm, cv = random_problem(rng, (), 5, 3, 2)
     cv4 = rng.normal(size=(2, 4, 5, 5))
     res = lqr_backward(Fm, fv, Cm, cv4)  # Fm, fv, Cm broadcast over the (2, 4) batch
-    ref = lqr_backward(np.broadcast_to(Fm, (2, 4) + Fm.shape), fv, Cm, cv4, backend="numpy")
+    ref = lqr_backward(np.broadcast_to(Fm, (2, 4) + Fm.shape), fv, Cm, cv4, backend="reference")
     assert res.K.shape == (2, 4, 5, 2, 3) and res.Vxx.shape == (2, 4, 6, 3, 3)
     assert_same(res, ref, ("K", "k", "Vxx", "Vx", "pd"))
 
@@ -166,7 +166,7 @@ def test_failing_game_step_is_masked_per_problem(B, mu):
     Cm[0, 4, u, u] = -50.0 * np.eye(dU)
     Cm[1, 2, v, v] = 50.0 * np.eye(dV)
     kw = dict(mu_u=mu, mu_v=mu, Vxx_final=np.eye(dX), Vx_final=rng.normal(size=dX))
-    ref = game_backward(Fm, fv, Cm, cv, dU, backend="numpy", **kw)
+    ref = game_backward(Fm, fv, Cm, cv, dU, backend="reference", **kw)
     res = game_backward(Fm, fv, Cm, cv, dU, **kw)
     assert_same(res, ref, GAME_FIELDS + ("solved",))
     assert res.bounded_all.tolist() == [b > 1 for b in range(B)]
@@ -187,7 +187,8 @@ def test_failing_game_step_is_masked_per_problem(B, mu):
 @pytest.mark.parametrize("B", [2, 9])  # rows and lanes
 def test_asymmetric_cost_is_solved_by_its_symmetric_part(B):
     """0.5 z'Cm z sees only sym(Cm): both backends give the results of sym(Cm), for the LQR and
-    the game (they used to differ: the kernels read the lower triangle, numpy the full matrix)."""
+    the game (the kernels and the former batched numpy backend used to differ: the kernels read
+    the lower triangle, numpy the full matrix)."""
     rng = np.random.default_rng(17)
     dX, dU, dV, T = 4, 2, 2, 6
     for game_dU, dW in ((None, dU), (dU, dU + dV)):
@@ -198,8 +199,8 @@ def test_asymmetric_cost_is_solved_by_its_symmetric_part(B):
             fields, solve = LQR_FIELDS, lambda C, **kw: lqr_backward(Fm, fv, C, cv, **kw)
         else:
             fields, solve = GAME_FIELDS, lambda C, **kw: game_backward(Fm, fv, C, cv, dU, **kw)
-        sym = solve(Cm, backend="numpy")
-        for backend in ("compiled", "numpy"):
+        sym = solve(Cm, backend="reference")
+        for backend in ("compiled", "reference"):
             assert_same(solve(Ca, backend=backend), sym, fields)  # Qtt, dV, Vc included
 
 
@@ -230,6 +231,6 @@ def test_read_only_and_writable_inputs_share_one_compilation(game):
     a, b = solve(Fm, fv, Cm, cv), solve(*frozen)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
-    kernel = kernels._game_rows if game else kernels._lqr_rows
+    kernel = kernels.rows.game_kernel if game else kernels.rows.lqr_kernel
     assert len(kernel.signatures) == 1, kernel.signatures
     assert all(t.mutable is False for t in kernel.signatures[0][:4])

@@ -29,8 +29,6 @@ LONG_MODULES = {
     "maths/dynamics.py",    # NIW prior, GMM prior, per-step MAP fit, DynamicsModel
     "maths/game_cstep.py",  # the KL-constrained game step and its dual search
     "maths/ilqg.py",        # iLQG and iDG with their regularisation schedules
-    "maths/kernels.py",     # the numba kernels of the LQR and game backward passes
-    "maths/lqr.py",         # TV-LQR backward / forward passes, KL between LG distributions
 }
 
 LONG_FUNCTIONS = {
@@ -38,10 +36,7 @@ LONG_FUNCTIONS = {
     ("loop/gps.py", "GPS._iteration"),
     ("maths/cstep.py", "kl_constrained_step"),
     ("maths/game_cstep.py", "kl_constrained_game_step"),
-    ("maths/idg.py", "game_backward"),
     ("maths/ilqg.py", "_optimise"),
-    ("maths/kernels.py", "_game_lanes"),
-    ("maths/lqr.py", "lqr_backward"),
     ("policies/neural.py", "GaussianMLPPolicy.fit"),
     ("stages/robustness.py", "plot_robustness"),
     ("stages/robustness.py", "run_sweep"),

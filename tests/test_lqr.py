@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
+from gps_idg.maths import reference
+from gps_idg.maths.backward import BACKENDS
 from gps_idg.maths.lqr import (
     LinearGaussianGains,
     forward_gaussian,
@@ -25,23 +27,6 @@ def random_lq(rng, lead, T, dX, dU, scale=0.4):
     return Fm, fv, Cm, cv
 
 
-def reference_lqr(Fm, fv, Cm, cv):
-    """Slow, readable per-step LQR on one problem (no batch axes)."""
-    T, dX, dXU = Fm.shape
-    Vxx, Vx = np.zeros((dX, dX)), np.zeros(dX)
-    K, k = np.zeros((T, dXU - dX, dX)), np.zeros((T, dXU - dX))
-    for t in reversed(range(T)):
-        Q = Cm[t] + Fm[t].T @ Vxx @ Fm[t]
-        q = cv[t] + Fm[t].T @ (Vx + Vxx @ fv[t])
-        Quu, Qux, Qu = Q[dX:, dX:], Q[dX:, :dX], q[dX:]
-        K[t] = -np.linalg.solve(Quu, Qux)
-        k[t] = -np.linalg.solve(Quu, Qu)
-        Vxx = Q[:dX, :dX] - Qux.T @ np.linalg.solve(Quu, Qux)
-        Vxx = 0.5 * (Vxx + Vxx.T)
-        Vx = q[:dX] - Qux.T @ np.linalg.solve(Quu, Qu)
-    return K, k, Vxx, Vx
-
-
 def rollout_cost(Fm, fv, Cm, cv, K, k, x0):
     x, J = x0, 0.0
     for t in range(Fm.shape[0]):
@@ -51,7 +36,8 @@ def rollout_cost(Fm, fv, Cm, cv, K, k, x0):
     return J
 
 
-def test_long_horizon_matches_dare():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_long_horizon_matches_dare(backend):
     rng = np.random.default_rng(0)
     dX, dU, T = 4, 2, 400
     A = rng.normal(size=(dX, dX)) * 0.5
@@ -60,7 +46,8 @@ def test_long_horizon_matches_dare():
     R = np.diag(rng.uniform(0.1, 1.0, dU))
     Fm = np.broadcast_to(np.c_[A, B], (T, dX, dX + dU))
     Cm = np.broadcast_to(sl.block_diag(Q, R), (T, dX + dU, dX + dU))
-    res = lqr_backward(Fm, np.zeros((T, dX)), Cm, np.zeros((T, dX + dU)), Vxx_final=Q)
+    res = lqr_backward(Fm, np.zeros((T, dX)), Cm, np.zeros((T, dX + dU)), Vxx_final=Q,
+                       backend=backend)
     P = sl.solve_discrete_are(A, B, Q, R)
     Kd = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     assert res.pd_ok
@@ -112,11 +99,10 @@ def test_matches_reference_and_value_is_cost_to_go():
     rng = np.random.default_rng(1)
     Fm, fv, Cm, cv = random_lq(rng, (), 20, 5, 3)
     res = lqr_backward(Fm, fv, Cm, cv)
-    K, k, Vxx, Vx = reference_lqr(Fm, fv, Cm, cv)
-    np.testing.assert_allclose(res.K, K, atol=1e-10)
-    np.testing.assert_allclose(res.k, k, atol=1e-10)
-    np.testing.assert_allclose(res.Vxx[0], Vxx, atol=1e-10)
-    np.testing.assert_allclose(res.Vx[0], Vx, atol=1e-10)
+    ref = reference.backward_pass(Fm, fv, Cm, cv, 3)  # the LQR: the game with dV = 0
+    assert ref.solved.all() and ref.K.shape == res.K.shape
+    for name in ("K", "k", "Vxx", "Vx"):
+        np.testing.assert_allclose(getattr(res, name), getattr(ref, name), atol=1e-10)
     x0 = rng.normal(size=5)
     J = rollout_cost(Fm, fv, Cm, cv, res.K, res.k, x0)
     value = 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0]

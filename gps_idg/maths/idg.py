@@ -57,21 +57,14 @@ import functools
 
 import numpy as np
 
-from gps_idg.maths.lqr import (
-    _batch_major,
-    _check_shapes,
-    _CholWithInverse,
-    _expected_change,
-    _policy_value,
-    _q_all,
-    _QStep,
-    _safe_cholesky,
-    _terminal_arrays,
-    _terminal_values,
-    _value_constants,
-    lqr_backward,
-    sym,
+from gps_idg.maths.backward import (
+    backend_module,
+    expected_change,
+    flatten_batch,
+    q_blocks,
+    value_constants,
 )
+from gps_idg.maths.lqr import lqr_backward, sym
 
 __all__ = ["GameResult", "game_backward", "critical_gamma", "CriticalGamma", "closed_loop_hinf_sq"]
 
@@ -146,7 +139,7 @@ class GameResult:
 
     @functools.cached_property
     def _q(self) -> tuple[np.ndarray, np.ndarray]:
-        return _q_all((self.Fm, self.fv, sym(self.Cm), self.cv), self.Vxx, self.Vx)
+        return q_blocks(self.Fm, self.fv, sym(self.Cm), self.cv, self.Vxx, self.Vx)
 
     @property
     def Qtt(self) -> np.ndarray:
@@ -163,12 +156,12 @@ class GameResult:
         """[..., T, 2] coefficients of the expected change alpha dV0 + alpha^2 dV1 of a step
         alpha: [kw' Q_w, 0.5 kw' Q_ww kw] with kw = [ku; kv] (includes ku' Q_uv kv)."""
         dX = self.Ku.shape[-1]
-        return _expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
+        return expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
 
     @functools.cached_property
     def Vc(self) -> np.ndarray:
         """Game value constants [..., T+1]."""
-        return _value_constants(self.fv, self.Vxx, self.Vx, self.dV)
+        return value_constants(self.fv, self.Vxx, self.Vx, self.dV)
 
     @property
     def expected_change(self) -> np.ndarray:
@@ -199,8 +192,8 @@ def game_backward(
       mu_u, mu_v: >= 0; Quu + mu_u I and Qvv - mu_v I are used in the solve (``solved``); the
         saddle flags ``u_ok``, ``v_ok`` are those of the unregularised Quu, Qvv.
       Vxx_final, Vx_final: terminal value [..., dX, dX], [..., dX] (default zero).
-      backend: "compiled" (default: ``kernels.game_pass``) or "numpy" (the same recursion in
-        batched numpy calls; the reference the tests compare against).
+      backend: "compiled" (default: ``kernels.game_pass``) or "reference" (the readable
+        per-step recursion of ``gps_idg.maths.reference`` that the tests compare against).
 
     Returns:
       GameResult. At steps where the (regularised) solve fails (``solved`` False), both players'
@@ -209,106 +202,36 @@ def game_backward(
       = 0 and ``bounded_all``; with a regulariser, ``bounded_all`` still reports the saddle
       condition of the unregularised blocks. Nothing is raised.
 
-    Implementation (the Schur-complement solution, by elimination): with Lv Lv' = -Qvv~ and
-    Yv = Lv^-1 [Qvx Qv], the maximised Q in (u, x) has u rows R~u = [Qux Qu] + Yv_u' Yv and
-    Hessian S_u = Quu~ + Yv_u'Yv_u (Yv_u = Lv^-1 Qvu); with Lu Lu' = S_u and Yu = Lu^-1 R~u:
-    [Ku ku] = -Lu^-T Yu, [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv), and Vxx = Qxx + Yv_x'Yv_x -
-    Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three Cholesky factorisations per step (Quu for
-    the check, -Qvv~ and S_u~ with their inverses), and with a regulariser the checks of both
-    the unregularised blocks (the flags) and the regularised ones (the solve); the numpy backend
-    does each as one batched LAPACK call (``lqr._CholWithInverse``), the compiled one runs the
-    whole recursion in one kernel call.
+    Implementation (compiled; the Schur-complement solution, by elimination): with Lv Lv' =
+    -Qvv~ and Yv = Lv^-1 [Qvx Qv], the maximised Q in (u, x) has u rows R~u = [Qux Qu] +
+    Yv_u' Yv and Hessian S_u = Quu~ + Yv_u'Yv_u (Yv_u = Lv^-1 Qvu); with Lu Lu' = S_u and
+    Yu = Lu^-1 R~u: [Ku ku] = -Lu^-T Yu, [Kv kv] = Lv^-T (Yv_u [Ku ku] + Yv), and Vxx = Qxx +
+    Yv_x'Yv_x - Yu_x'Yu_x, Vx = Qx + Yv_x'yv_1 - Yu_x'yu_1. Three Cholesky factorisations per
+    step (Quu for the check, -Qvv~ and S_u~ with their inverses), and with a regulariser the
+    checks of both the unregularised blocks (the flags) and the regularised ones (the solve);
+    the whole recursion of the batch is one kernel call.
     """
-    if backend not in ("compiled", "numpy"):
-        raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
     cv = np.asarray(cv, dtype=float)
     if Fm.ndim < 3:
         raise ValueError(f"Fm must be [..., T, dX, dX+dU+dV], got {Fm.shape}")
-    dX, dZ = Fm.shape[-2:]
-    dW = dZ - dX
-    dV = dW - dU
+    dV = Fm.shape[-1] - Fm.shape[-2] - dU
     if dU < 1 or dV < 1:
         raise ValueError(f"need dU >= 1 and dV >= 1, got Fm {Fm.shape} with dU = {dU}")
     if mu_u < 0 or mu_v < 0:
         raise ValueError("mu_u and mu_v must be >= 0")
-    lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
-    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
-    if backend == "compiled":
-        from gps_idg.maths import kernels  # numba: imported where it runs
-
-        Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
-        out = kernels.game_pass(Fm_b, fv_b, Cm_b, cv_b, dU, mu_u, mu_v, Vxx_T, Vx_T)
-        Kw, kw, Vxx, Vx, u_ok, v_ok, solved = (a.reshape(lead + a.shape[1:]) for a in out)
-        return GameResult(
-            Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:], Vxx=Vxx,
-            Vx=Vx, u_ok=u_ok, v_ok=v_ok, solved=solved, mu_u=float(mu_u), mu_v=float(mu_v),
-            Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
-        )
-    Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
-    Cm_b = sym(Cm_b)
-    Kw = np.empty((T, B, dW, dX))
-    kw = np.empty((T, B, dW))
-    u_ok = np.ones((T, B), dtype=bool)
-    v_ok = np.ones((T, B), dtype=bool)
-    solved = np.ones((T, B), dtype=bool)
-    chol_v = _CholWithInverse(B, dV, sign=-1.0, shift=mu_v)  # -Qvv + mu_v I
-    chol_u = _CholWithInverse(B, dU, shift=mu_u)  # S_u + mu_u I
-    eye_u = float(mu_u) * np.eye(dU)
-    qstep = _QStep(B, n)
-    iu, iv = slice(dX, dX + dU), slice(dX + dU, n)
-    use_reg = bool(mu_u or mu_v)
-    x1 = np.r_[0:dX, n]  # the x and constant columns of the [x, u, v, 1] rows
-
-    for t in range(T - 1, -1, -1):
-        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[t + 1], Vx[t + 1])
-        # The saddle flags on the unregularised blocks, the solve on the regularised ones.
-        _, u_ok[t] = _safe_cholesky(Qzz[:, iu, iu])
-        ok_u = u_ok[t] | _safe_cholesky(Qzz[:, iu, iu] + eye_u)[1] if mu_u else u_ok[t].copy()
-        _, Lvit, ok_v = chol_v(Qzz[:, iv, iv])
-        if mu_v:
-            _, v_ok[t] = _safe_cholesky(-Qzz[:, iv, iv])
-        elif ok_v is not None:
-            v_ok[t] = ok_v
-        Yv = np.swapaxes(Lvit, -1, -2) @ np.concatenate([Qzz[:, iv, :], qz[:, iv]], axis=-1)
-        Yvu = Yv[:, :, iu]
-        Ru = np.concatenate([Qzz[:, iu, :], qz[:, iu]], axis=-1)
-        Ru += np.swapaxes(Yvu, -1, -2) @ Yv  # u rows of the v-maximised Q  [B, dU, n+1]
-        _, Luit, ok_s = chol_u(Ru[:, :, iu])
-        Yu = np.swapaxes(Luit, -1, -2) @ Ru
-        Wu = -(Luit @ Yu)  # [Ku . . ku] over the columns [x, u, v, 1]
-        Wv = Lvit @ (Yvu @ Wu + Yv)
-        Kw[t, :, :dU] = Wu[:, :, :dX]
-        kw[t, :, :dU] = Wu[:, :, n]
-        Kw[t, :, dU:] = Wv[:, :, :dX]
-        kw[t, :, dU:] = Wv[:, :, n]
-        ok = ok_u
-        if ok_v is not None:
-            ok = ok & ok_v
-        if ok_s is not None:
-            ok = ok & ok_s
-        solved[t] = ok
-        if not ok.all():
-            Kw[t, ~ok] = 0.0
-            kw[t, ~ok] = 0.0
-        if use_reg or not ok.all():
-            _policy_value(Qzz, qz, Kw[t], kw[t], Vxx[t], Vx[t])
-        else:
-            Yvx, Yux = Yv[:, :, :dX], Yu[:, :, :dX]
-            Z = np.swapaxes(Yvx, -1, -2) @ Yv[:, :, x1]
-            Z -= np.swapaxes(Yux, -1, -2) @ Yu[:, :, x1]
-            np.add(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[t])
-            np.add(qz[:, :dX, 0], Z[:, :, dX], out=Vx[t])
-
-    Kw = _batch_major(Kw, lead)
-    kw = _batch_major(kw, lead)
+    passes = backend_module(backend)
+    batch = flatten_batch(Fm, fv, Cm, cv)
+    out = passes.game_pass(*batch.arrays, int(dU), float(mu_u), float(mu_v),
+                           *batch.terminal(Vxx_final, Vx_final))
+    Kw, kw, Vxx, Vx, u_ok, v_ok, solved = (batch.shaped(a) for a in out)
+    Fm, fv, Cm, cv = (batch.shaped(a) for a in batch.arrays)
     return GameResult(
-        Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:],
-        Vxx=_batch_major(Vxx, lead), Vx=_batch_major(Vx, lead), u_ok=_batch_major(u_ok, lead),
-        v_ok=_batch_major(v_ok, lead), solved=_batch_major(solved, lead), mu_u=float(mu_u),
-        mu_v=float(mu_v), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
+        Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:], Vxx=Vxx, Vx=Vx,
+        u_ok=u_ok, v_ok=v_ok, solved=solved, mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm, fv=fv,
+        Cm=Cm, cv=cv,
     )
 
 

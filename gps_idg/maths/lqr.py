@@ -32,13 +32,16 @@ Backward recursion (``lqr_backward``), from V_T given (zero unless ``Vxx_final``
     Quu~  = Q_uu + reg I                                  (regularised; Cholesky checks it is PD)
     K_t = -Quu~^-1 Q_ux,   k_t = -Quu~^-1 Q_u
     Vxx_t = Q_xx + K' Q_uu K + K' Q_ux + Q_xu K           (value of the gain actually returned;
-    Vx_t  = Q_x  + K' Q_uu k + K' Q_u  + Q_xu k            equals Q_xx - Q_xu Q_uu^-1 Q_ux and
-    Vc_t  = Vc_{t+1} + fv' Vx_{t+1} + 0.5 fv' Vxx_{t+1} fv Q_x - Q_xu Q_uu^-1 Q_u when reg = 0)
-            + 0.5 k' Q_uu k + k' Q_u
+    Vx_t  = Q_x  + K' Q_uu k + K' Q_u  + Q_xu k            with reg = 0 it equals
+                                                           Q_xx - Q_xu Q_uu^-1 Q_ux and
+                                                           Q_x - Q_xu Q_uu^-1 Q_u)
+    Vc_t  = Vc_{t+1} + fv' Vx_{t+1} + 0.5 fv' Vxx_{t+1} fv + 0.5 k' Q_uu k + k' Q_u
 
 All blocks use the unregularised Q_uu except the gain solve, as in Tassa et al. (2012), so
 Vxx/Vx are the exact quadratic value of the controller returned. ``dV[..., t] = [k' Q_u,
 0.5 k' Q_uu k]`` gives the expected cost change of a step alpha as alpha dV0 + alpha^2 dV1.
+This is the LQ game of ``gps_idg.maths.idg`` without a maximiser (dV = 0): the readable
+reference ``gps_idg.maths.reference`` spells out both, one step at a time.
 
 The forward pass (``forward_gaussian``) and the KL (``traj_kl``) follow GPS's
 ``forward`` and ``traj_distr_kl``; see their docstrings.
@@ -51,6 +54,14 @@ import functools
 from typing import Any
 
 import numpy as np
+
+from gps_idg.maths.backward import (
+    backend_module,
+    expected_change,
+    flatten_batch,
+    q_blocks,
+    value_constants,
+)
 
 __all__ = [
     "LQRResult",
@@ -84,9 +95,6 @@ class LinearGaussianGains:
     """Action covariance [..., T, dU, dU], or None when ``inv_pol_covar`` is given."""
     inv_pol_covar: np.ndarray | None = None
     """Action precision [..., T, dU, dU], or None when ``pol_covar`` is given."""
-
-
-_BIG = 1e150  # trailing diagonal of the augmented Cholesky; it never enters the blocks we use
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,7 +149,7 @@ class LQRResult:
 
     @functools.cached_property
     def _q(self) -> tuple[np.ndarray, np.ndarray]:
-        return _q_all((self.Fm, self.fv, sym(self.Cm), self.cv), self.Vxx, self.Vx)
+        return q_blocks(self.Fm, self.fv, sym(self.Cm), self.cv, self.Vxx, self.Vx)
 
     @property
     def Qtt(self) -> np.ndarray:
@@ -157,12 +165,12 @@ class LQRResult:
     def dV(self) -> np.ndarray:
         """Expected-change coefficients [..., T, 2]: [k' Q_u, 0.5 k' Q_uu k] per step."""
         dX = self.K.shape[-1]
-        return _expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
+        return expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
 
     @functools.cached_property
     def Vc(self) -> np.ndarray:
         """Value constants [..., T+1] (absent cost constants excluded)."""
-        return _value_constants(self.fv, self.Vxx, self.Vx, self.dV)
+        return value_constants(self.fv, self.Vxx, self.Vx, self.dV)
 
     @functools.cached_property
     def pol_covar(self) -> np.ndarray:
@@ -178,171 +186,6 @@ class LQRResult:
     def expected_reduction(self) -> np.ndarray:
         """[..., 2] sums of ``dV`` over time."""
         return self.dV.sum(axis=-2)
-
-
-def _q_all(problem, Vxx, Vx):
-    """Qtt [..., T, n, n] and Qt [..., T, n] of all steps at once from the values V_{t+1}."""
-    Fm, fv, Cm, cv = problem
-    Vn = Vxx[..., 1:, :, :]
-    Ft = np.swapaxes(Fm, -1, -2)
-    Qtt = Cm + Ft @ Vn @ Fm
-    Qt = cv + (Ft @ (Vx[..., 1:, :] + (Vn @ fv[..., None])[..., 0])[..., None])[..., 0]
-    return Qtt, Qt
-
-
-def _expected_change(k, Qw, Qww):
-    """[..., T, 2]: [k' Q_w, 0.5 k' Q_ww k]."""
-    d0 = np.einsum("...i,...i->...", k, Qw)
-    d1 = 0.5 * np.einsum("...i,...ij,...j->...", k, Qww, k)
-    return np.stack([d0, d1], axis=-1)
-
-
-def _value_constants(fv, Vxx, Vx, dV):
-    """Vc [..., T+1]: Vc_T = 0, Vc_t = Vc_{t+1} + fv'Vx' + 0.5 fv'Vxx' fv + dV0 + dV1."""
-    Vn = Vxx[..., 1:, :, :]
-    step = (np.einsum("...i,...i->...", fv, Vx[..., 1:, :])
-            + 0.5 * np.einsum("...i,...ij,...j->...", fv, Vn, fv) + dV.sum(-1))
-    Vc = np.zeros(step.shape[:-1] + (step.shape[-1] + 1,))
-    Vc[..., :-1] = np.cumsum(step[..., ::-1], axis=-1)[..., ::-1]
-    return Vc
-
-
-def _safe_cholesky(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched lower Cholesky of a [B, n, n]; returns (L, ok [B]). Failing entries get L = I."""
-    try:
-        return np.linalg.cholesky(a), np.ones(a.shape[0], dtype=bool)
-    except np.linalg.LinAlgError:
-        pass
-    ok = np.zeros(a.shape[0], dtype=bool)
-    chol = np.broadcast_to(np.eye(a.shape[-1]), a.shape).copy()
-    for i in range(a.shape[0]):  # only reached on failure; per-entry to find which ones failed
-        try:
-            chol[i] = np.linalg.cholesky(a[i])
-            ok[i] = True
-        except np.linalg.LinAlgError:
-            ok[i] = False
-    return chol, ok
-
-
-class _CholWithInverse:
-    """Batched lower Cholesky factor L of H [B, m, m] together with L^-T, in one LAPACK call.
-
-    The factor of the augmented matrix [[H, .], [I, s I]] (lower triangle only) is
-    [[L, 0], [L^-T, .]]: its lower-left block is I L^-T. The trailing s I block (s = 1e150) keeps
-    the whole matrix positive definite whenever H is and never enters L or L^-T. numpy's
-    batched cholesky is several times faster than its batched solve for these small sizes.
-    """
-
-    def __init__(self, B: int, m: int, sign: float = 1.0, shift: float = 0.0):
-        self.m = m
-        self.sign = sign
-        self.shift = shift * np.eye(m)
-        self.buf = np.zeros((B, 2 * m, 2 * m))
-        self.buf[:, m:, :m] = np.eye(m)
-        self.buf[:, np.arange(m, 2 * m), np.arange(m, 2 * m)] = _BIG
-        self.eye = np.eye(m)
-
-    def __call__(self, H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Factor sign * H + shift I: (L, L^-T, None if all PD else ok [B]); failures get I."""
-        m = self.m
-        top = self.buf[:, :m, :m]
-        if self.sign < 0:
-            np.negative(H, out=top)
-        else:
-            top[...] = H
-        if self.shift.any():
-            top += self.shift
-        try:
-            F = np.linalg.cholesky(self.buf)
-            return F[:, :m, :m], F[:, m:, :m], None
-        except np.linalg.LinAlgError:
-            pass
-        F, ok = _safe_cholesky(self.buf)
-        F[~ok, :m, :m] = self.eye
-        F[~ok, m:, :m] = self.eye
-        return F[:, :m, :m], F[:, m:, :m], ok
-
-
-class _QStep:
-    """Q blocks of one step in reused contiguous buffers (writing into fresh memory is slow).
-
-    Returns (Qzz [B, n, n] = Cm + F' Vxx F, qz [B, n] = cv + F' (Vx + Vxx fv)), z = [x; w].
-    """
-
-    def __init__(self, B: int, n: int):
-        self.Qzz = np.empty((B, n, n))
-        self.qz = np.empty((B, n, 1))
-
-    def __call__(self, F, f, Cm, cv, Vxx, Vx):
-        Ft = np.swapaxes(F, -1, -2)
-        np.add(Cm, Ft @ (Vxx @ F), out=self.Qzz)
-        Vf = Vxx @ f[..., None]
-        Vf += Vx[..., None]
-        np.add(cv[..., None], Ft @ Vf, out=self.qz)
-        return self.Qzz, self.qz
-
-
-def _check_shapes(Fm, fv, Cm, cv):
-    """Check the shapes, broadcast to the batch and flatten it: (lead, B, T, dX, n, (Fm, fv, Cm,
-    cv) as [B, ...])."""
-    *lead, T, dX, n = Fm.shape
-    if fv.shape[-2:] != (T, dX) or Cm.shape[-3:] != (T, n, n) or cv.shape[-2:] != (T, n):
-        raise ValueError(
-            f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
-        )
-    lead = np.broadcast_shapes(tuple(lead), fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
-    B = int(np.prod(lead, dtype=int))
-
-    def flat(a, tail):
-        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
-
-    return lead, B, T, dX, n, (flat(Fm, (T, dX, n)), flat(fv, (T, dX)), flat(Cm, (T, n, n)),
-                               flat(cv, (T, n)))
-
-
-def _terminal_arrays(B, dX, lead, Vxx_final, Vx_final):
-    """Terminal value Vxx_T [B, dX, dX] (symmetrised), Vx_T [B, dX] (zeros by default)."""
-    Vxx_T = (np.zeros((B, dX, dX)) if Vxx_final is None else
-             np.broadcast_to(sym(np.asarray(Vxx_final, dtype=float)), lead + (dX, dX))
-             .reshape(B, dX, dX))
-    Vx_T = (np.zeros((B, dX)) if Vx_final is None else
-            np.broadcast_to(np.asarray(Vx_final, dtype=float), lead + (dX,)).reshape(B, dX))
-    return Vxx_T, Vx_T
-
-
-def _terminal_values(B, T, dX, lead, Vxx_final, Vx_final):
-    """Time-major value arrays Vxx [T+1, B, dX, dX], Vx [T+1, B, dX], terminal value filled.
-
-    The numpy time loop writes one contiguous [B, ...] slice per step; results are returned as
-    [B, T+1, ...] views (``_batch_major``).
-    """
-    Vxx = np.empty((T + 1, B, dX, dX))
-    Vx = np.empty((T + 1, B, dX))
-    Vxx[T], Vx[T] = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
-    return Vxx, Vx
-
-
-def _batch_major(a: np.ndarray, lead: tuple[int, ...]) -> np.ndarray:
-    """View of a time-major [T, B, ...] array as [*lead, T, ...] (no copy)."""
-    return np.swapaxes(a, 0, 1).reshape(lead + (a.shape[0],) + a.shape[2:])
-
-
-def _policy_value(Qzz, qz, K, k, out_xx, out_x):
-    """Value of the policy w = K x + k in Q (Qzz [B, n, n], qz [B, n, 1], w = z[dX:]).
-
-    V2 = Qxx + K'Qww K + K'Qwx + Qxw K, V1 = Qx + K'Qww k + K'Qw + Qxw k, written to out_*.
-    """
-    dX = K.shape[-1]
-    Qww = Qzz[:, dX:, dX:]
-    Qwx = Qzz[:, dX:, :dX]
-    Qw = qz[:, dX:, 0]
-    Kt = np.swapaxes(K, -1, -2)
-    KtQwx = Kt @ Qwx
-    V2 = Qzz[:, :dX, :dX] + Kt @ (Qww @ K) + KtQwx + np.swapaxes(KtQwx, -1, -2)
-    out_xx[...] = 0.5 * (V2 + np.swapaxes(V2, -1, -2))
-    Qwwk = (Qww @ k[..., None])[..., 0]
-    out_x[...] = (qz[:, :dX, 0] + (Kt @ (Qwwk + Qw)[..., None])[..., 0]
-                  + (np.swapaxes(Qwx, -1, -2) @ k[..., None])[..., 0])
 
 
 def lqr_backward(
@@ -363,14 +206,14 @@ def lqr_backward(
       fv: dynamics offsets [..., T, dX].
       Cm: cost Hessians [..., T, dXU, dXU]; only the symmetric part ``sym(Cm)`` enters (the
         cost is 0.5 xu' Cm xu): both backends solve it (the compiled one forms it as it reads Cm,
-        the numpy one makes a symmetrised copy), and ``Qtt`` is built from it.
+        the reference symmetrises each step's copy), and ``Qtt`` is built from it.
       cv: cost gradients [..., T, dXU].
       reg: added to the diagonal of Q_uu before the gain solve (control-space regularisation).
-      Vxx_final: terminal value Hessian [..., dX, dX] (default zero).
+      Vxx_final: terminal value Hessian [..., dX, dX] (default zero; its symmetric part enters).
       Vx_final: terminal value gradient [..., dX] (default zero).
       backend: "compiled" (default: the numba kernels of ``gps_idg.maths.kernels``) or
-        "numpy" (the same recursion in batched numpy calls; the reference the tests compare
-        against). The two agree to rounding.
+        "reference" (``gps_idg.maths.reference``: the readable per-step numpy recursion that
+        the tests compare the kernels against; slow). The two agree to rounding.
 
     Returns:
       LQRResult. Where Q_uu + reg I is not positive definite at some step, ``pd`` is False there,
@@ -378,70 +221,24 @@ def lqr_backward(
       with finite numbers), ``Quu``/``Quu_chol`` hold the identity there, and ``pd_ok`` is False
       for that batch entry: its gains are not a solution. Nothing is raised.
 
-    Implementation: per step one Cholesky factor L of Q_uu (+ reg I) and its inverse; with
-    Y = L^-1 [Q_ux, Q_u]: [K, k] = -L^-T Y and Vxx = Q_xx - Y_x'Y_x, Vx = Q_x - Y_x'y_1
-    (symmetric by construction). The numpy backend does each step as a few batched calls
-    (``_CholWithInverse`` yields L and L^-T in one LAPACK call); the compiled one runs the whole
-    recursion in one kernel call.
+    Implementation (compiled): per step one Cholesky factor L of Q_uu (+ reg I) and its
+    inverse; with Y = L^-1 [Q_ux, Q_u]: [K, k] = -L^-T Y and, with reg = 0, Vxx = Q_xx -
+    Y_x'Y_x, Vx = Q_x - Y_x'y_1 (symmetric by construction); the whole recursion of the batch
+    is one kernel call.
     """
-    if backend not in ("compiled", "numpy"):
-        raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
     Fm = np.asarray(Fm, dtype=float)
     fv = np.asarray(fv, dtype=float)
     Cm = np.asarray(Cm, dtype=float)
     cv = np.asarray(cv, dtype=float)
     if Fm.ndim < 3 or Fm.shape[-1] <= Fm.shape[-2]:
         raise ValueError(f"Fm must be [..., T, dX, dX+dU] with dU > 0, got {Fm.shape}")
-    lead, B, T, dX, n, (Fm_b, fv_b, Cm_b, cv_b) = _check_shapes(Fm, fv, Cm, cv)
-    dU = n - dX
-    Fm_o, fv_o, Cm_o, cv_o = (a.reshape(lead + a.shape[1:]) for a in (Fm_b, fv_b, Cm_b, cv_b))
-    if backend == "compiled":
-        from gps_idg.maths import kernels  # numba: imported where it runs
-
-        Vxx_T, Vx_T = _terminal_arrays(B, dX, lead, Vxx_final, Vx_final)
-        K, k, Vxx, Vx, L, Lit, pd = kernels.lqr_pass(Fm_b, fv_b, Cm_b, cv_b, reg, Vxx_T, Vx_T)
-        shaped = (a.reshape(lead + a.shape[1:]) for a in (K, k, Vxx, Vx, L, Lit, pd))
-        K, k, Vxx, Vx, L, Lit, pd = shaped
-        return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd,
-                         reg=float(reg), Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o)
-    Vxx, Vx = _terminal_values(B, T, dX, lead, Vxx_final, Vx_final)
-    Cm_b = sym(Cm_b)
-    K = np.empty((T, B, dU, dX))
-    k = np.empty((T, B, dU))
-    Lall = np.empty((T, B, dU, dU))
-    Litall = np.empty((T, B, dU, dU))
-    pd = np.ones((T, B), dtype=bool)
-    chol = _CholWithInverse(B, dU, shift=reg)
-    qstep = _QStep(B, n)
-
-    for t in range(T - 1, -1, -1):
-        Qzz, qz = qstep(Fm_b[:, t], fv_b[:, t], Cm_b[:, t], cv_b[:, t], Vxx[t + 1], Vx[t + 1])
-        L, Lit, ok = chol(Qzz[:, dX:, dX:])
-        R = np.concatenate([Qzz[:, dX:, :dX], qz[:, dX:]], axis=-1)  # [Qux Qu]  [B, dU, dX+1]
-        Y = np.swapaxes(Lit, -1, -2) @ R  # L^-1 [Qux Qu]
-        W = Lit @ Y
-        np.negative(W[:, :, :dX], out=K[t])
-        np.negative(W[:, :, dX], out=k[t])
-        if ok is not None:
-            pd[t] = ok
-            K[t, ~ok] = 0.0
-            k[t, ~ok] = 0.0
-        if reg or ok is not None:
-            _policy_value(Qzz, qz, K[t], k[t], Vxx[t], Vx[t])
-        else:
-            Yx = Y[:, :, :dX]
-            Z = np.swapaxes(Yx, -1, -2) @ Y  # [B, dX, dX+1]
-            np.subtract(Qzz[:, :dX, :dX], Z[:, :, :dX], out=Vxx[t])
-            np.subtract(qz[:, :dX, 0], Z[:, :, dX], out=Vx[t])
-        Lall[t] = L
-        Litall[t] = Lit
-
-    return LQRResult(
-        K=_batch_major(K, lead), k=_batch_major(k, lead), Vxx=_batch_major(Vxx, lead),
-        Vx=_batch_major(Vx, lead), Quu_chol=_batch_major(Lall, lead),
-        Linv_T=_batch_major(Litall, lead), pd=_batch_major(pd, lead), reg=float(reg),
-        Fm=Fm_o, fv=fv_o, Cm=Cm_o, cv=cv_o,
-    )
+    passes = backend_module(backend)
+    batch = flatten_batch(Fm, fv, Cm, cv)
+    out = passes.lqr_pass(*batch.arrays, float(reg), *batch.terminal(Vxx_final, Vx_final))
+    K, k, Vxx, Vx, L, Lit, pd = (batch.shaped(a) for a in out)
+    Fm, fv, Cm, cv = (batch.shaped(a) for a in batch.arrays)
+    return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd, reg=float(reg),
+                     Fm=Fm, fv=fv, Cm=Cm, cv=cv)
 
 
 def forward_gaussian(

@@ -76,8 +76,18 @@ def _minimiser_factor(Qr: np.ndarray, dU: int) -> np.ndarray | None:
     return _cholesky(Quu - Quv @ np.linalg.solve(Qvv, Quv.T))
 
 
-def backward_pass(Fm, fv, Cm, cv, dU, *, mu_u=0.0, mu_v=0.0, Vxx_final=None, Vx_final=None
-                  ) -> ReferencePass:
+def backward_pass(
+    Fm: np.ndarray,
+    fv: np.ndarray,
+    Cm: np.ndarray,
+    cv: np.ndarray,
+    dU: int,
+    *,
+    mu_u: float = 0.0,
+    mu_v: float = 0.0,
+    Vxx_final: np.ndarray | None = None,
+    Vx_final: np.ndarray | None = None,
+) -> ReferencePass:
     """Backward pass of one LQ game (dV = n - dX - dU >= 0; dV = 0: the LQR with reg = mu_u).
 
     Fm [T, dX, n], fv [T, dX], Cm [T, n, n] (only its symmetric part enters), cv [T, n]; dU the
@@ -98,11 +108,14 @@ def backward_pass(Fm, fv, Cm, cv, dU, *, mu_u=0.0, mu_v=0.0, Vxx_final=None, Vx_
     u_ok, v_ok, solved = (np.zeros(T, dtype=bool) for _ in range(3))
     chol_u = np.tile(np.eye(dU), (T, 1, 1))
     for t in reversed(range(T)):
+        # The Q expansion: stage cost plus the next value through the dynamics.
         F = Fm[t]
         Q = 0.5 * (Cm[t] + Cm[t].T) + F.T @ Vxx[t + 1] @ F
         q = cv[t] + F.T @ (Vx[t + 1] + Vxx[t + 1] @ fv[t])
+        # The saddle condition of the stage game, on the unregularised blocks.
         u_ok[t] = _cholesky(Q[u, u]) is not None
         v_ok[t] = _cholesky(-Q[v, v]) is not None
+        # The gains: the stationary point of the regularised stage game, where it is a saddle.
         Qr = Q[w, w] + shift
         Lu = _minimiser_factor(Qr, dU)
         if Lu is not None:
@@ -110,6 +123,7 @@ def backward_pass(Fm, fv, Cm, cv, dU, *, mu_u=0.0, mu_v=0.0, Vxx_final=None, Vx_
             chol_u[t] = Lu
             G = -np.linalg.solve(Qr, np.c_[Q[w, x], q[w]])
             K[t], k[t] = G[:, :dX], G[:, dX]
+        # The value of the gains returned (zero gains: that of w = 0), unregularised Q.
         Kt, kt = K[t], k[t]
         V = Q[x, x] + Kt.T @ Q[w, w] @ Kt + Kt.T @ Q[w, x] + Q[x, w] @ Kt
         Vxx[t] = 0.5 * (V + V.T)

@@ -428,7 +428,7 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok):
     [Q_ux Q_u], the value as in ``_value``. Where not PD: zero gains, L = Li = I, the value of
     u = 0.
     """
-    B, T, dX, n = Fm.shape
+    _, T, dX, n = Fm.shape
     groups, W = V.shape[0], V.shape[-1]
     dU = n - dX
     buffers = _step_buffers(dX, n, W)
@@ -459,7 +459,7 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, solved):
     (``_eliminate_v``, then ``_solve`` on the v-maximised u rows, ``_maximiser_gains``); the
     value as in ``_value``. Where not solved: zero gains, the value of w = 0.
     """
-    B, T, dX, n = Fm.shape
+    _, T, dX, n = Fm.shape
     groups, W = V.shape[0], V.shape[-1]
     dV = n - dX - dU
     buffers = _step_buffers(dX, n, W)

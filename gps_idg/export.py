@@ -9,10 +9,10 @@ gets:
   observation map (whether the goal is appended), and the experiment, seed, iteration and task
   config (`TaskConfig` as a dict). `load_policy` rebuilds the `GaussianMLPPolicy` from it.
 - `policy.ts`: TorchScript (``torch.jit.load``, no gps_idg import needed) of the mean action
-  in float64: ``module(x)`` for a GPS state x [..., dX] returns mu [..., dU], the observation
-  map included; a policy that reads the goal (youBot, ``goal_in_observation``) is called as
-  ``module(x, goal)`` with goal [2] or [..., 2] (metres). ``module.var`` holds the diagonal
-  action variance [dU]; actions outside the actuator range are clamped by the simulator.
+  in float64: ``module(x)`` for a GPS state x [..., dX] returns the mean action [..., dU], the
+  observation map included; a policy that reads the goal (youBot, ``goal_in_observation``) is
+  called as ``module(x, goal)`` with goal [2] or [..., 2] (metres). ``module.var`` holds the
+  diagonal action variance [dU]; actions outside the actuator range are clamped by the simulator.
 
 The TorchScript module computes in float64 with the float32 weights converted exactly, so it
 agrees with the network evaluated in float64 to rounding (the training-time ``act`` runs in

@@ -46,12 +46,12 @@ def test_dual_search_meets_the_kl_bound(seed):
     assert res.converged.all() and not res.inactive.any()
     assert np.all(np.abs(res.kl - eps) < 0.1 * eps)
     # The reported KL is the KL of the returned controller under its own marginals.
-    mu, sigma = lqr.forward_gaussian(res.policy.K, res.policy.k, res.policy.pol_covar,
+    xu_mean, xu_cov = lqr.forward_gaussian(res.policy.K, res.policy.k, res.policy.pol_covar,
                                      dyn.Fm, dyn.fv, dyn.dyn_covar, dyn.x0mu, dyn.x0sigma)
-    np.testing.assert_allclose(lqr.traj_kl(res.policy, ref, mu, sigma).sum(-1), res.kl, rtol=1e-8)
-    kl_alt = lqr.traj_kl_closed_form(res.policy, ref, mu[..., :4], sigma[..., :4, :4]).sum(-1)
+    np.testing.assert_allclose(lqr.traj_kl(res.policy, ref, xu_mean, xu_cov).sum(-1), res.kl, rtol=1e-8)
+    kl_alt = lqr.traj_kl_closed_form(res.policy, ref, xu_mean[..., :4], xu_cov[..., :4, :4]).sum(-1)
     np.testing.assert_allclose(kl_alt, res.kl, rtol=1e-6)
-    np.testing.assert_allclose(res.mu, mu)
+    np.testing.assert_allclose(res.xu_mean, xu_mean)
     # A looser bound needs a smaller multiplier.
     assert res.eta[0] > res.eta[1] > res.eta[2]
     assert len(set(res.iterations.tolist())) > 1 or res.iterations.max() > 1
@@ -194,7 +194,7 @@ def test_matches_a_generic_constrained_optimiser(eps):
     np.testing.assert_allclose(theta_c, theta_b, atol=1e-5)
     assert cost_c <= cost_b + 1e-7
     # And the expected cost from the Gaussian marginals matches the scalar formula.
-    np.testing.assert_allclose(cstep.estimate_cost(Cm, cv, res.mu, res.sigma).sum(), cost_c, rtol=1e-10)
+    np.testing.assert_allclose(cstep.estimate_cost(Cm, cv, res.xu_mean, res.xu_cov).sum(), cost_c, rtol=1e-10)
 
 
 def test_kl_decreases_along_a_fine_eta_scan():
@@ -208,9 +208,9 @@ def test_kl_decreases_along_a_fine_eta_scan():
     refs = LinearGaussianPolicy(tile(ref.K), tile(ref.k), tile(ref.pol_covar))
     fCm, fcv = cstep.kl_augmented_cost(tile(Cm), tile(cv), refs, etas)
     back = lqr.lqr_backward(dyn.Fm, dyn.fv, fCm, fcv)
-    mu, sigma = lqr.forward_gaussian(back.K, back.k, back.pol_covar,
+    xu_mean, xu_cov = lqr.forward_gaussian(back.K, back.k, back.pol_covar,
                                      dyn.Fm, dyn.fv, dyn.dyn_covar, dyn.x0mu, dyn.x0sigma)
-    kl = lqr.traj_kl(back, ref, mu, sigma).sum(-1)
+    kl = lqr.traj_kl(back, ref, xu_mean, xu_cov).sum(-1)
     assert np.all(np.diff(kl) < 0)
     eps = 0.3
     eta_cross = np.interp(np.log(eps), np.log(kl[::-1]), np.log(etas[::-1]))

@@ -130,33 +130,33 @@ def test_map_matches_closed_form_niw_posterior():
     """The MAP (mean="posterior") is the joint mode of the NIW posterior computed independently."""
     rng = np.random.default_rng(4)
     D, N = 4, 7
-    mu0 = rng.standard_normal(D)
+    mean0 = rng.standard_normal(D)
     kappa0, nu0 = 2.5, D + 5.0
     Psi0 = _random_spd(rng, D, 2.0)
     pts = rng.standard_normal((N, D)) * 1.5 + 0.7
     # Posterior by sequential one-point Bayesian updates (a different algebraic route).
-    k, mu, nu, Psi = kappa0, mu0.copy(), nu0, Psi0.copy()
+    k, mean, nu, Psi = kappa0, mean0.copy(), nu0, Psi0.copy()
     for x in pts:
-        d = x - mu
+        d = x - mean
         Psi = Psi + k / (k + 1) * np.outer(d, d)
-        mu = (k * mu + x) / (k + 1)
+        mean = (k * mean + x) / (k + 1)
         k, nu = k + 1, nu + 1
-    mode_mu, mode_sigma = mu, Psi / (nu + D + 2)  # joint posterior mode of NIW(mu, k, Psi, nu)
+    mode_mean, mode_sigma = mean, Psi / (nu + D + 2)  # joint posterior mode of NIW(mean, k, Psi, nu)
 
-    prior = NIWPrior(mu0=mu0, Phi=Psi0, m=np.asarray(kappa0), n0=np.asarray(nu0 + D + 2))
-    got_mu, got_sigma = niw_map(pts, prior, mean="posterior")
-    np.testing.assert_allclose(got_mu, mode_mu, atol=1e-12)
+    prior = NIWPrior(mean0=mean0, Phi=Psi0, m=np.asarray(kappa0), n0=np.asarray(nu0 + D + 2))
+    got_mean, got_sigma = niw_map(pts, prior, mean="posterior")
+    np.testing.assert_allclose(got_mean, mode_mean, atol=1e-12)
     np.testing.assert_allclose(got_sigma, mode_sigma, atol=1e-12)
-    emp_mu, emp_sigma = niw_map(pts, prior, mean="empirical")  # GPS: same sigma, sample mean
-    np.testing.assert_allclose(emp_mu, pts.mean(0), atol=1e-14)
+    emp_mean, emp_sigma = niw_map(pts, prior, mean="empirical")  # GPS: same sigma, sample mean
+    np.testing.assert_allclose(emp_mean, pts.mean(0), atol=1e-14)
     np.testing.assert_allclose(emp_sigma, mode_sigma, atol=1e-12)
 
     def log_post(m_, S_):
         return (stats.multivariate_normal.logpdf(pts, m_, S_).sum()
-                + stats.multivariate_normal.logpdf(m_, mu0, S_ / kappa0)
+                + stats.multivariate_normal.logpdf(m_, mean0, S_ / kappa0)
                 + stats.invwishart.logpdf(S_, df=nu0, scale=Psi0))
 
-    best = log_post(got_mu, got_sigma)
+    best = log_post(got_mean, got_sigma)
     for _ in range(30):  # the mode is a local maximum of the exact log posterior
         dm = 1e-3 * rng.standard_normal(D)
         dS = 1e-3 * rng.standard_normal((D, D))
@@ -166,24 +166,24 @@ def test_map_matches_closed_form_niw_posterior():
 def test_niw_map_batched_and_zero_prior():
     rng = np.random.default_rng(5)
     pts = rng.standard_normal((3, 5, 9, 4))  # [M, T, N, D]
-    mu0 = rng.standard_normal((3, 5, 4))
+    mean0 = rng.standard_normal((3, 5, 4))
     Phi = np.stack([np.stack([_random_spd(rng, 4) for _ in range(5)]) for _ in range(3)])
     m = rng.uniform(0.5, 2, (3, 5))
     n0 = rng.uniform(0.5, 2, (3, 5))
-    mu, sigma = niw_map(pts, NIWPrior(mu0, Phi, m, n0))
+    mean, sigma = niw_map(pts, NIWPrior(mean0, Phi, m, n0))
     i, t = 2, 3
     x = pts[i, t]
     xbar = x.mean(0)
     S = (x - xbar).T @ (x - xbar) / 9
-    ref = (Phi[i, t] + 9 * S + 9 * m[i, t] / (9 + m[i, t]) * np.outer(xbar - mu0[i, t], xbar - mu0[i, t])) / (9 + n0[i, t])
+    ref = (Phi[i, t] + 9 * S + 9 * m[i, t] / (9 + m[i, t]) * np.outer(xbar - mean0[i, t], xbar - mean0[i, t])) / (9 + n0[i, t])
     np.testing.assert_allclose(sigma[i, t], ref, atol=1e-12)
-    zero = NIWPrior(mu0, np.zeros_like(Phi), np.zeros((3, 5)), np.zeros((3, 5)))
+    zero = NIWPrior(mean0, np.zeros_like(Phi), np.zeros((3, 5)), np.zeros((3, 5)))
     np.testing.assert_allclose(niw_map(pts, zero)[1], niw_map(pts, None)[1], atol=1e-14)
     # conditioning equals the textbook formula
-    F, f, cov = condition_gaussian(mu, sigma, 3)
+    F, f, cov = condition_gaussian(mean, sigma, 3)
     s = sigma[i, t]
     np.testing.assert_allclose(F[i, t], s[3:, :3] @ np.linalg.inv(s[:3, :3]), atol=1e-10)
-    np.testing.assert_allclose(f[i, t], mu[i, t, 3:] - F[i, t] @ mu[i, t, :3], atol=1e-10)
+    np.testing.assert_allclose(f[i, t], mean[i, t, 3:] - F[i, t] @ mean[i, t, :3], atol=1e-10)
     np.testing.assert_allclose(cov[i, t], s[3:, 3:] - s[3:, :3] @ np.linalg.solve(s[:3, :3], s[:3, 3:]), atol=1e-10)
 
 
@@ -199,14 +199,14 @@ def test_prior_evaluation_matches_per_step_reference():
     niw = prior.evaluate(X[:5], U[:5])
     g = prior.mixture.gmm
     P, D = 200, 8
-    assert niw.mu0.shape == (10, D) and niw.Phi.shape == (10, D, D)
+    assert niw.mean0.shape == (10, D) and niw.Phi.shape == (10, D, D)
     for t in range(10):  # slow readable reference
         z = np.c_[X[:5, t], U[:5, t], X[:5, t + 1]]
         w = g.predict_proba(z).mean(0)
-        mu = sum(w[k] * g.means_[k] for k in range(g.n_components))
-        cov = sum(w[k] * (g.covariances_[k] + np.outer(g.means_[k] - mu, g.means_[k] - mu))
+        mean = sum(w[k] * g.means_[k] for k in range(g.n_components))
+        cov = sum(w[k] * (g.covariances_[k] + np.outer(g.means_[k] - mean, g.means_[k] - mean))
                   for k in range(g.n_components))
-        np.testing.assert_allclose(niw.mu0[t], mu, atol=1e-10)
+        np.testing.assert_allclose(niw.mean0[t], mean, atol=1e-10)
         np.testing.assert_allclose(niw.Phi[t], 2.5 * cov, atol=1e-10)
         assert niw.m[t] == 2.5
         np.testing.assert_allclose(niw.n0[t], 2.5 * (P - D - 2) / P)
@@ -235,12 +235,12 @@ def test_warm_start_continues_from_previous_parameters():
     mix = GaussianMixturePrior(cfg, rng=np.random.default_rng(0))
     assert mix.fit(pts).cold_start
     prev = mix.gmm
-    w, mu, prec = prev.weights_.copy(), prev.means_.copy(), prev.precisions_.copy()
+    w, means, prec = prev.weights_.copy(), prev.means_.copy(), prev.precisions_.copy()
     new = pts + 0.3 * rng.standard_normal(pts.shape)
     diag = mix.fit(new)
     assert not diag.cold_start and mix.gmm is prev and diag.em_iterations == 1
     # one EM step from exactly the previous parameters
-    ref = GaussianMixture(3, covariance_type="full", weights_init=w, means_init=mu,
+    ref = GaussianMixture(3, covariance_type="full", weights_init=w, means_init=means,
                           precisions_init=prec, max_iter=1, reg_covar=cfg.reg_covar).fit(new)
     np.testing.assert_allclose(mix.gmm.means_, ref.means_, atol=1e-8)
     np.testing.assert_allclose(mix.gmm.covariances_, ref.covariances_, atol=1e-8)
@@ -323,15 +323,15 @@ def test_batched_over_conditions_equals_per_condition():
 def test_initial_state_distribution():
     rng = np.random.default_rng(13)
     X0 = rng.standard_normal((5, 3)) * [1.0, 0.1, 0.0]
-    mu, sigma = fit_initial_state(X0, None, 1e-4)
-    np.testing.assert_allclose(mu, X0.mean(0))
-    np.testing.assert_allclose(sigma, np.diag(np.maximum(X0.var(0), 1e-4)))
-    prior = NIWPrior(mu0=np.ones(3), Phi=np.diag([2.0, 0.5, 0.0]), m=np.asarray(4.0), n0=np.asarray(3.0))
-    mu, sigma = fit_initial_state(X0, prior, 1e-4)
+    x0mu, x0sigma = fit_initial_state(X0, None, 1e-4)
+    np.testing.assert_allclose(x0mu, X0.mean(0))
+    np.testing.assert_allclose(x0sigma, np.diag(np.maximum(X0.var(0), 1e-4)))
+    prior = NIWPrior(mean0=np.ones(3), Phi=np.diag([2.0, 0.5, 0.0]), m=np.asarray(4.0), n0=np.asarray(3.0))
+    x0mu, x0sigma = fit_initial_state(X0, prior, 1e-4)
     d = X0.mean(0) - 1.0
     ref = (prior.Phi + 5 * np.diag(X0.var(0)) + 5 * 4 / 9 * np.outer(d, d)) / 8
     ref[np.diag_indices(3)] = np.maximum(np.diag(ref), 1e-4)
-    np.testing.assert_allclose(sigma, ref, atol=1e-14)
+    np.testing.assert_allclose(x0sigma, ref, atol=1e-14)
     # the model's x0 prior is the buffer's: identical x0 everywhere gives the floor
     Xs, Us, *_ = tv_linear_system(rng, N=10, T=5, dX=3, dU=1, noise=0.1)
     Xs[:, 0] = 0.5

@@ -298,11 +298,11 @@ def test_linearize_is_first_order_accurate(name):
     errors = []
     for eps in (1e-2, 5e-3, 2.5e-3):
         actual = env.step_state(x + eps * dx, u + eps * du, v + eps * dv) - nominal
-        linear = eps * (lin.fx_full[0] @ dx + lin.fu_full[0] @ du + lin.fv_full[0] @ dv)
+        linear = eps * (lin.dfdx_full[0] @ dx + lin.dfdu_full[0] @ du + lin.dfdv_full[0] @ dv)
         errors.append(np.linalg.norm(actual - linear))
         assert errors[-1] < 0.05 * np.linalg.norm(actual)
         # the physics-state Jacobians predict the physics part just as well
-        linear_p = eps * (lin.fx[0] @ dx[:dP] + lin.fu[0] @ du + lin.fv[0] @ dv)
+        linear_p = eps * (lin.dfdx[0] @ dx[:dP] + lin.dfdu[0] @ du + lin.dfdv[0] @ dv)
         assert np.linalg.norm(actual[:dP] - linear_p) <= errors[-1] + 1e-12
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all((ratios > 3.0) & (ratios < 5.0)), ratios
@@ -316,21 +316,21 @@ def test_linearize_batch_and_affine_term(name):
     us = np.stack([np.stack([_random_action(env, rng) for _ in range(3)]) for _ in range(2)])
     lin = env.linearize(xs, us)
     dX, dP, dU, dV = env.dX, env.physics_dim, env.dU, env.dV
-    assert lin.fx.shape == (2, 3, dP, dP) and lin.fu.shape == (2, 3, dP, dU)
-    assert lin.fv.shape == (2, 3, dP, dV) and lin.dx_dp.shape == (2, 3, dX, dP)
-    assert lin.fx_full.shape == (2, 3, dX, dX) and lin.fc_full.shape == (2, 3, dX)
+    assert lin.dfdx.shape == (2, 3, dP, dP) and lin.dfdu.shape == (2, 3, dP, dU)
+    assert lin.dfdv.shape == (2, 3, dP, dV) and lin.dx_dp.shape == (2, 3, dX, dP)
+    assert lin.dfdx_full.shape == (2, 3, dX, dX) and lin.fc_full.shape == (2, 3, dX)
     # vs=None is the zero disturbance; the affine model reproduces the simulated next state
     zero = env.linearize(xs[0, :1], us[0, :1], np.zeros((1, dV)))
-    np.testing.assert_allclose(zero.fx[0], lin.fx[0, 0], atol=1e-12)
+    np.testing.assert_allclose(zero.dfdx[0], lin.dfdx[0, 0], atol=1e-12)
     x_full = xs.copy()
     x_full[..., dP:] = 0.0
-    predicted = (np.einsum('...ij,...j', lin.fx_full, x_full)
-                 + np.einsum('...ij,...j', lin.fu_full, us) + lin.fc_full)
+    predicted = (np.einsum('...ij,...j', lin.dfdx_full, x_full)
+                 + np.einsum('...ij,...j', lin.dfdu_full, us) + lin.fc_full)
     np.testing.assert_allclose(predicted, lin.x_next, atol=1e-9)
     np.testing.assert_allclose(lin.x_next, env.step_state(xs, us), atol=1e-12)
     # the full-state Jacobians chain the physics ones through dx_dp at the next state
-    np.testing.assert_allclose(lin.fx_full[..., :dP, :dP], lin.fx, atol=1e-12)
-    np.testing.assert_array_equal(lin.fx_full[..., dP:], 0.0)
+    np.testing.assert_allclose(lin.dfdx_full[..., :dP, :dP], lin.dfdx, atol=1e-12)
+    np.testing.assert_array_equal(lin.dfdx_full[..., dP:], 0.0)
     np.testing.assert_array_equal(lin.dx_dp[..., :dP, :], np.broadcast_to(np.eye(dP),
                                                                            (2, 3, dP, dP)))
 

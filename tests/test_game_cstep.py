@@ -84,8 +84,8 @@ def test_large_gamma_equals_the_kl_constrained_lqr_step(u_covariance):
     np.testing.assert_allclose(res.policy.K, one.policy.K, atol=1e-6)
     np.testing.assert_allclose(res.policy.k, one.policy.k, atol=1e-6)
     np.testing.assert_allclose(res.policy.pol_covar, one.policy.pol_covar, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(res.mu[..., xu], one.mu, atol=1e-6)
-    np.testing.assert_allclose(res.sigma[..., xu, xu], one.sigma, atol=1e-6)
+    np.testing.assert_allclose(res.z_mean[..., xu], one.xu_mean, atol=1e-6)
+    np.testing.assert_allclose(res.z_cov[..., xu, xu], one.xu_cov, atol=1e-6)
     assert np.abs(res.adversary.K).max() < 1e-6 and np.abs(res.adversary.k).max() < 1e-6
     assert np.isinf(res.unbounded_eta).all()
 
@@ -154,7 +154,7 @@ def test_fixed_eta_saddle_matches_brute_force_stationary_point(T):
     # The KL reported is the one in the Lagrangian: (L(eta) - L(0)) / eta at the same controllers.
     J, cost = lagrangian(sol.x, T).real, lagrangian(sol.x, T, eta=0.0).real
     np.testing.assert_allclose(sad.kl, (J - cost) / ETA, rtol=1e-10)
-    np.testing.assert_allclose(cstep.estimate_cost(Cm, cv, sad.mu, sad.sigma).sum(), cost, rtol=1e-10)
+    np.testing.assert_allclose(cstep.estimate_cost(Cm, cv, sad.z_mean, sad.z_cov).sum(), cost, rtol=1e-10)
     # The "schur" option: the same gains, precision S~_u = Q~uu - Q~uv Q~vv^-1 Q~vu (> Q~uu).
     schur = game_cstep.game_step_at_eta(dyn, Cm, cv, ref, ETA,
                                         game_cstep.GameCStepConfig(u_covariance="schur", adversary_covar=SV))
@@ -178,7 +178,7 @@ def test_dual_search_meets_the_bound_with_both_players_acting(seed):
     assert res.eta[0] > res.eta[1] > res.eta[2]
     # The adversary acts: its mean disturbance is not small, and the u controller differs from
     # the single-player C-step's at the same eta.
-    assert np.abs(res.mu[..., dX + dU:]).max(axis=(-1, -2)).min() > 0.1
+    assert np.abs(res.z_mean[..., dX + dU:]).max(axis=(-1, -2)).min() > 0.1
     xu = slice(0, dX + dU)
     dyn_xu = SimpleNamespace(Fm=dyn.Fm[..., xu], fv=dyn.fv, dyn_covar=dyn.dyn_covar,
                              x0mu=dyn.x0mu, x0sigma=dyn.x0sigma)
@@ -191,12 +191,12 @@ def test_dual_search_meets_the_bound_with_both_players_acting(seed):
     np.testing.assert_allclose(res.adversary.k, sad.adversary.k, atol=1e-12)
     np.testing.assert_allclose(res.kl, sad.kl, rtol=1e-12)
     # The z marginals follow the full joint dynamics x' = Fm z + fv + w.
-    m_next = np.einsum("...ij,...j->...i", dyn.Fm[:, :-1], res.mu[:, :-1]) + dyn.fv[:, :-1]
-    np.testing.assert_allclose(res.mu[:, 1:, :dX], m_next, atol=1e-10)
-    S_next = dyn.Fm[:, :-1] @ res.sigma[:, :-1] @ np.swapaxes(dyn.Fm[:, :-1], -1, -2) + dyn.dyn_covar[:, :-1]
-    np.testing.assert_allclose(res.sigma[:, 1:, :dX, :dX], S_next, atol=1e-10)
+    m_next = np.einsum("...ij,...j->...i", dyn.Fm[:, :-1], res.z_mean[:, :-1]) + dyn.fv[:, :-1]
+    np.testing.assert_allclose(res.z_mean[:, 1:, :dX], m_next, atol=1e-10)
+    S_next = dyn.Fm[:, :-1] @ res.z_cov[:, :-1] @ np.swapaxes(dyn.Fm[:, :-1], -1, -2) + dyn.dyn_covar[:, :-1]
+    np.testing.assert_allclose(res.z_cov[:, 1:, :dX, :dX], S_next, atol=1e-10)
     # An independent KL formula on the closed-loop state marginals.
-    kl_alt = lqr.traj_kl_closed_form(res.policy, ref, res.mu[..., :dX], res.sigma[..., :dX, :dX])
+    kl_alt = lqr.traj_kl_closed_form(res.policy, ref, res.z_mean[..., :dX], res.z_cov[..., :dX, :dX])
     np.testing.assert_allclose(kl_alt.sum(-1), res.kl, rtol=1e-6)
     # The "schur" covariance option is searched the same way.
     schur = game_cstep.kl_constrained_game_step(
@@ -205,7 +205,7 @@ def test_dual_search_meets_the_bound_with_both_players_acting(seed):
 
 
 def test_marginals_match_monte_carlo_rollouts():
-    """Sampling both returned controllers on the fitted dynamics reproduces mu, sigma and the cost."""
+    """Sampling both returned controllers on the fitted dynamics reproduces z_mean, z_cov and the cost."""
     dyn, Cm, cv, ref = lq_game(3, M=1, T=10)
     cfg = game_cstep.GameCStepConfig(adversary_covar=0.05)
     res = game_cstep.kl_constrained_game_step(dyn, Cm, cv, ref, 5.0, config=cfg)
@@ -219,13 +219,13 @@ def test_marginals_match_monte_carlo_rollouts():
         v = res.adversary.act(t, x, rng.standard_normal((1, n, 2)))
         z = np.concatenate([x, u, v], axis=-1)
         se = z.std(axis=1) / np.sqrt(n)
-        assert np.all(np.abs(z.mean(axis=1) - res.mu[:, t]) < 5 * se + 1e-12)
+        assert np.all(np.abs(z.mean(axis=1) - res.z_mean[:, t]) < 5 * se + 1e-12)
         total += 0.5 * np.einsum("mni,mij,mnj->mn", z, Cm[:, t], z) + z @ cv[0, t]
         w = rng.standard_normal((1, n, dX)) @ np.linalg.cholesky(dyn.dyn_covar[0, t]).T
         x = np.einsum("mij,mnj->mni", dyn.Fm[:, t], z) + dyn.fv[:, t, None] + w
-    est = cstep.estimate_cost(Cm, cv, res.mu, res.sigma).sum(-1)
+    est = cstep.estimate_cost(Cm, cv, res.z_mean, res.z_cov).sum(-1)
     assert abs(total.mean() - est[0]) < 5 * total.std() / np.sqrt(n)
-    np.testing.assert_allclose(np.cov(z[0].T), res.sigma[0, -1], atol=0.05)
+    np.testing.assert_allclose(np.cov(z[0].T), res.z_cov[0, -1], atol=0.05)
 
 
 def test_kl_rising_below_the_unbounded_eta_is_handled():
@@ -397,7 +397,7 @@ def test_batched_equals_one_problem_at_a_time():
         np.testing.assert_allclose(one.policy.K, res.policy.K[m], atol=1e-10)
         np.testing.assert_allclose(one.policy.pol_covar, res.policy.pol_covar[m], atol=1e-12)
         np.testing.assert_allclose(one.adversary.K, res.adversary.K[m], atol=1e-10)
-        np.testing.assert_allclose(one.sigma, res.sigma[m], atol=1e-10)
+        np.testing.assert_allclose(one.z_cov, res.z_cov[m], atol=1e-10)
 
 
 # ------------------------------------------------------------------ eta raising, cost, errors

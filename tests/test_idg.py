@@ -102,7 +102,7 @@ def test_batched_matches_single_and_regularised_value():
     for i in range(2):
         for j in range(3):
             one = game_backward(Fm[i, j], fv[i, j], Cm[i, j], cv[i, j], 2, mu_u=0.5, mu_v=0.7)
-            for name in ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "Vc", "dV", "u_ok", "v_ok"):
+            for name in ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "Vc", "dJ", "u_ok", "v_ok"):
                 np.testing.assert_allclose(getattr(res, name)[i, j], getattr(one, name), atol=1e-12)
     # With regularisation the gains change, and the value is still the exact value of that pair.
     r = game_backward(Fm[0, 0], fv[0, 0], Cm[0, 0], cv[0, 0], 2, mu_u=0.5, mu_v=0.7)

@@ -33,12 +33,12 @@ def pendulum_step(x, u, v=None):
 
 def pendulum_linearize(xs, us, vs):
     T = us.shape[0]
-    fx, fu = np.zeros((T, 2, 2)), np.zeros((T, 2, 1))
+    dfdx, dfdu = np.zeros((T, 2, 2)), np.zeros((T, 2, 1))
     dw_dth, dw_dw = -DT * G * np.cos(xs[:, 0]), 1.0 - DT * DAMPING
-    fx[:, 1, 0], fx[:, 1, 1] = dw_dth, dw_dw
-    fx[:, 0, 0], fx[:, 0, 1] = 1.0 + DT * dw_dth, DT * dw_dw
-    fu[:, 1, 0], fu[:, 0, 0] = DT, DT * DT
-    return fx, fu, (fu.copy() if vs is not None else None)
+    dfdx[:, 1, 0], dfdx[:, 1, 1] = dw_dth, dw_dw
+    dfdx[:, 0, 0], dfdx[:, 0, 1] = 1.0 + DT * dw_dth, DT * dw_dw
+    dfdu[:, 1, 0], dfdu[:, 0, 0] = DT, DT * DT
+    return dfdx, dfdu, (dfdu.copy() if vs is not None else None)
 
 
 PENDULUM = Model(pendulum_step, pendulum_linearize)

@@ -13,8 +13,8 @@ from gps_idg.maths import kernels
 from gps_idg.maths.idg import game_backward
 from gps_idg.maths.lqr import lqr_backward
 
-LQR_FIELDS = ("K", "k", "Vxx", "Vx", "Quu_chol", "Linv_T", "pd", "Qtt", "Qt", "dV", "Vc")
-GAME_FIELDS = ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "u_ok", "v_ok", "Qtt", "dV", "Vc")
+LQR_FIELDS = ("K", "k", "Vxx", "Vx", "Quu_chol", "Linv_T", "pd", "Qtt", "Qt", "dJ", "Vc")
+GAME_FIELDS = ("Ku", "ku", "Kv", "kv", "Vxx", "Vx", "u_ok", "v_ok", "Qtt", "dJ", "Vc")
 
 
 def random_problem(rng, lead, T, dX, dW, game_dU=None, gamma=20.0):
@@ -201,7 +201,7 @@ def test_asymmetric_cost_is_solved_by_its_symmetric_part(B):
             fields, solve = GAME_FIELDS, lambda C, **kw: game_backward(Fm, fv, C, cv, dU, **kw)
         sym = solve(Cm, backend="reference")
         for backend in ("compiled", "reference"):
-            assert_same(solve(Ca, backend=backend), sym, fields)  # Qtt, dV, Vc included
+            assert_same(solve(Ca, backend=backend), sym, fields)  # Qtt, dJ, Vc included
 
 
 @pytest.mark.parametrize("game", [False, True])

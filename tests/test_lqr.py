@@ -121,7 +121,7 @@ def test_batched_matches_single():
     for i in range(3):
         for j in range(2):
             one = lqr_backward(Fm[i, j], fv[i, j], Cm[i, j], cv[i, j], reg=0.3)
-            for name in ("K", "k", "Vxx", "Vx", "Vc", "Qtt", "Qt", "dV", "pol_covar"):
+            for name in ("K", "k", "Vxx", "Vx", "Vc", "Qtt", "Qt", "dJ", "pol_covar"):
                 np.testing.assert_allclose(getattr(res, name)[i, j], getattr(one, name), atol=1e-12)
 
 
@@ -162,13 +162,13 @@ def test_forward_gaussian_matches_monte_carlo():
     W = rng.normal(size=(T, dX, dX)) * 0.1
     dyn_covar = W @ np.swapaxes(W, -1, -2) + 0.01 * np.eye(dX)
     x0mu, x0sigma = rng.normal(size=dX), 0.2 * np.eye(dX)
-    mu, sigma = forward_gaussian(K, k, S, Fm, fv, dyn_covar, x0mu, x0sigma)
+    xu_mean, xu_cov = forward_gaussian(K, k, S, Fm, fv, dyn_covar, x0mu, x0sigma)
     x = rng.multivariate_normal(x0mu, x0sigma, size=N)
     for t in range(T):
         u = x @ K[t].T + k[t] + rng.multivariate_normal(np.zeros(dU), S[t], size=N)
         xu = np.c_[x, u]
-        np.testing.assert_allclose(xu.mean(0), mu[t], atol=0.03)
-        np.testing.assert_allclose(np.cov(xu.T), sigma[t], atol=0.05 * np.abs(sigma[t]).max())
+        np.testing.assert_allclose(xu.mean(0), xu_mean[t], atol=0.03)
+        np.testing.assert_allclose(np.cov(xu.T), xu_cov[t], atol=0.05 * np.abs(xu_cov[t]).max())
         x = xu @ Fm[t].T + fv[t] + rng.multivariate_normal(np.zeros(dX), dyn_covar[t], size=N)
 
 
@@ -177,20 +177,20 @@ def test_traj_kl_matches_closed_form_and_is_zero_for_equal():
     T, dX, dU = 8, 4, 2
     Fm, fv, _, _ = random_lq(rng, (), T, dX, dU, scale=0.3)
     new, prev = random_controller(rng, T, dU, dX), random_controller(rng, T, dU, dX)
-    mu, sigma = forward_gaussian(*new, Fm, fv, np.broadcast_to(0.01 * np.eye(dX), (T, dX, dX)),
+    xu_mean, xu_cov = forward_gaussian(*new, Fm, fv, np.broadcast_to(0.01 * np.eye(dX), (T, dX, dX)),
                                  np.zeros(dX), 0.1 * np.eye(dX))
-    kl = traj_kl(new, prev, mu, sigma, clip=False)
-    ref = traj_kl_closed_form(new, prev, mu[:, :dX], sigma[:, :dX, :dX])
+    kl = traj_kl(new, prev, xu_mean, xu_cov, clip=False)
+    ref = traj_kl_closed_form(new, prev, xu_mean[:, :dX], xu_cov[:, :dX, :dX])
     np.testing.assert_allclose(kl, ref, rtol=1e-10)
     assert (kl > 0).all()
     # Given by precision instead of covariance: same numbers.
     by_prec = LinearGaussianGains(new[0], new[1], inv_pol_covar=np.linalg.inv(new[2]))
-    np.testing.assert_allclose(traj_kl(by_prec, prev, mu, sigma), kl, rtol=1e-10)
-    np.testing.assert_allclose(traj_kl(new, new, mu, sigma, clip=False), 0.0, atol=1e-10)
+    np.testing.assert_allclose(traj_kl(by_prec, prev, xu_mean, xu_cov), kl, rtol=1e-10)
+    np.testing.assert_allclose(traj_kl(new, new, xu_mean, xu_cov, clip=False), 0.0, atol=1e-10)
     # Batched over a leading axis.
     stack = tuple(np.stack([a, b]) for a, b in zip(new, prev))
-    kl_b = traj_kl(stack, (prev[0][None], prev[1][None], prev[2][None]), np.stack([mu, mu]),
-                   np.stack([sigma, sigma]))
+    kl_b = traj_kl(stack, (prev[0][None], prev[1][None], prev[2][None]), np.stack([xu_mean, xu_mean]),
+                   np.stack([xu_cov, xu_cov]))
     np.testing.assert_allclose(kl_b[0], kl, rtol=1e-10)
     np.testing.assert_allclose(kl_b[1], 0.0, atol=1e-10)
 
@@ -200,10 +200,10 @@ def test_lqr_result_feeds_traj_kl():
     Fm, fv, Cm, cv = random_lq(rng, (), 10, 3, 2)
     res = lqr_backward(Fm, fv, Cm, cv)
     dyn_covar = np.broadcast_to(1e-3 * np.eye(3), (10, 3, 3))
-    mu, sigma = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv, dyn_covar, np.zeros(3),
+    xu_mean, xu_cov = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv, dyn_covar, np.zeros(3),
                                  np.eye(3))
     prev = (res.K, res.k + 0.1, res.pol_covar)
-    kl = traj_kl(res, prev, mu, sigma)
+    kl = traj_kl(res, prev, xu_mean, xu_cov)
     P = res.Quu
     np.testing.assert_allclose(kl, 0.5 * 0.01 * P.sum(axis=(-1, -2)), rtol=1e-10)
 

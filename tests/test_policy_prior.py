@@ -21,10 +21,10 @@ def test_recovers_time_varying_linear_policy_without_prior():
     K = rng.standard_normal((T, dU, dX))
     k = rng.standard_normal((T, dU))
     X = visited_states(rng, N, T, dX)
-    pol_mu = np.einsum("tux,ntx->ntu", K, X) + k
+    pol_mean = np.einsum("tux,ntx->ntu", K, X) + k
     S = np.diag([0.3, 0.1])
     pol_sig = np.broadcast_to(S, (N, T, dU, dU))
-    lin = PolicyPriorGMM(PolicyPriorConfig(), np.random.default_rng(0)).fit(X, pol_mu, pol_sig)  # no mixture yet: ridge least squares
+    lin = PolicyPriorGMM(PolicyPriorConfig(), np.random.default_rng(0)).fit(X, pol_mean, pol_sig)  # no mixture yet: ridge least squares
     assert isinstance(lin, PolicyLinearization)
     pol_K, pol_k, pol_S = lin
     assert pol_K.shape == (T, dU, dX) and pol_k.shape == (T, dU) and pol_S.shape == (T, dU, dU)
@@ -37,19 +37,19 @@ def test_strength_zero_prior_is_least_squares():
     rng = np.random.default_rng(1)
     N, T, dX, dU = 40, 5, 3, 2
     X = visited_states(rng, N, T, dX)
-    pol_mu = np.tanh(X[..., :dU]) + 0.1 * rng.standard_normal((N, T, dU))  # not linear
+    pol_mean = np.tanh(X[..., :dU]) + 0.1 * rng.standard_normal((N, T, dU))  # not linear
     cfg = PolicyPriorConfig(gmm=GMMPriorConfig(max_clusters=3, min_samples_per_cluster=20, strength=0.0),
                             regularization=0.0)
     prior = PolicyPriorGMM(cfg, rng=np.random.default_rng(0))
     prior.update(X, lambda x: np.tanh(x[..., :dU]))
     assert prior.mixture.fitted
-    pol_K, pol_k, pol_S = prior.fit(X, pol_mu, np.zeros((dU, dU)))
+    pol_K, pol_k, pol_S = prior.fit(X, pol_mean, np.zeros((dU, dU)))
     for t in range(T):
         A = np.c_[X[:, t], np.ones(N)]
-        coef, *_ = np.linalg.lstsq(A, pol_mu[:, t], rcond=None)
+        coef, *_ = np.linalg.lstsq(A, pol_mean[:, t], rcond=None)
         np.testing.assert_allclose(pol_K[t], coef[:-1].T, atol=1e-10)
         np.testing.assert_allclose(pol_k[t], coef[-1], atol=1e-10)
-        r = pol_mu[:, t] - A @ coef
+        r = pol_mean[:, t] - A @ coef
         np.testing.assert_allclose(pol_S[t], r.T @ r / N, atol=1e-10)
 
 
@@ -70,9 +70,9 @@ def test_prior_recovers_linear_policy_from_fewer_samples_than_dimensions():
     prior.update(X_old, policy_mean)
     diag = prior.update(X, policy_mean)
     assert prior.buffer_size == 20 and diag.clusters == 4 and not diag.cold_start
-    pol_mu = policy_mean(X)
-    with_prior = prior.fit(X, pol_mu, np.zeros((dU, dU)))
-    without = PolicyPriorGMM(cfg, np.random.default_rng(0)).fit(X, pol_mu, np.zeros((dU, dU)))
+    pol_mean = policy_mean(X)
+    with_prior = prior.fit(X, pol_mean, np.zeros((dU, dU)))
+    without = PolicyPriorGMM(cfg, np.random.default_rng(0)).fit(X, pol_mean, np.zeros((dU, dU)))
     err_prior = np.abs(with_prior.pol_K - K).max()
     err_ls = np.abs(without.pol_K - K).max()
     assert err_prior < 1e-4, err_prior

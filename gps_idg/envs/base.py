@@ -116,25 +116,25 @@ class Linearization:
     """Jacobians of the control-step map along a trajectory (leading batch axes [...], then T).
 
     Physics part (p = x[:dP], p' = f(p, u, v)):
-        fx [..., T, dP, dP], fu [..., T, dP, dU], fv [..., T, dP, dV].
+        dfdx [..., T, dP, dP], dfdu [..., T, dP, dU], dfdv [..., T, dP, dV].
     Full GPS state (x' = g(f(x[:dP], u, v)), derived entries recomputed from p'):
-        fx_full [..., T, dX, dX] (zero columns for the derived entries of x),
-        fu_full [..., T, dX, dU], fv_full [..., T, dX, dV], and the affine term
-        fc_full [..., T, dX] = x_next - fx_full x - fu_full u - fv_full v, so that
-        x' ~= fx_full x + fu_full u + fv_full v + fc_full.
+        dfdx_full [..., T, dX, dX] (zero columns for the derived entries of x),
+        dfdu_full [..., T, dX, dU], dfdv_full [..., T, dX, dV], and the affine term
+        fc_full [..., T, dX] = x_next - dfdx_full x - dfdu_full u - dfdv_full v, so that
+        x' ~= dfdx_full x + dfdu_full u + dfdv_full v + fc_full.
     Derived entries:
         dx_dp [..., T, dX, dP] Jacobian of the GPS state w.r.t. the physics state at x_t,
         x_next [..., T, dX] the simulated next state from (x_t, u_t, v_t).
     """
 
-    fx: np.ndarray
-    fu: np.ndarray
-    fv: np.ndarray
+    dfdx: np.ndarray
+    dfdu: np.ndarray
+    dfdv: np.ndarray
     dx_dp: np.ndarray
     x_next: np.ndarray
-    fx_full: np.ndarray
-    fu_full: np.ndarray
-    fv_full: np.ndarray
+    dfdx_full: np.ndarray
+    dfdu_full: np.ndarray
+    dfdv_full: np.ndarray
     fc_full: np.ndarray
 
 
@@ -375,8 +375,8 @@ class GpsEnvironment(control.Environment):
             vs: [..., T, dV] or None (zero disturbance). T may be any length.
 
         Returns:
-            Linearization with fx, fu, fv (physics state), dx_dp, x_next and the full-state
-            fx_full, fu_full, fv_full, fc_full.
+            Linearization with dfdx, dfdu, dfdv (physics state), dx_dp, x_next and the full-state
+            dfdx_full, dfdu_full, dfdv_full, fc_full.
         """
         xs = np.asarray(xs, dtype=np.float64)
         us = np.asarray(us, dtype=np.float64)
@@ -394,9 +394,9 @@ class GpsEnvironment(control.Environment):
         dX, dP, dU, dV = self.dX, self.physics_dim, self.dU, self.dV
         model = self._physics.model.ptr
         feedback = self._physics.substep_feedback
-        fx = np.empty(lead + (dP, dP))
-        fu = np.empty(lead + (dP, dU))
-        fv = np.empty(lead + (dP, dV))
+        dfdx = np.empty(lead + (dP, dP))
+        dfdu = np.empty(lead + (dP, dU))
+        dfdv = np.empty(lead + (dP, dV))
         dx_dp = np.empty(lead + (dX, dP))
         dxn_dp = np.empty(lead + (dX, dP))
         x_next = np.empty(lead + (dX,))
@@ -407,24 +407,25 @@ class GpsEnvironment(control.Environment):
                 model, self._scratch, p, self._control(us[idx], vs[idx]), self._n_sub,
                 eps=self._fd_eps, centered=self._fd_centered, feedback=feedback)
             self._check_scratch()
-            fx[idx] = jac.A
-            fu[idx] = jac.B[:, :dU]
-            fv[idx] = jac.B[:, dU:dU + dV]
+            dfdx[idx] = jac.A
+            dfdu[idx] = jac.B[:, :dU]
+            dfdv[idx] = jac.B[:, dU:dU + dV]
             data = self._load(jac.p_next)
             x_next[idx] = self._task.gps_state(self._physics, data)
             dxn_dp[idx] = self._task.state_jacobian(self._physics, data)
             dx_dp[idx] = self._task.state_jacobian(self._physics, self._load(p))
-        fx_full = np.zeros(lead + (dX, dX))
-        fx_full[..., :dP] = dxn_dp @ fx
-        fu_full = dxn_dp @ fu
-        fv_full = dxn_dp @ fv
+        dfdx_full = np.zeros(lead + (dX, dX))
+        dfdx_full[..., :dP] = dxn_dp @ dfdx
+        dfdu_full = dxn_dp @ dfdu
+        dfdv_full = dxn_dp @ dfdv
         x_full = np.zeros(lead + (dX,))
         x_full[..., :dP] = xs[..., :dP]
-        fc_full = (x_next - np.einsum('...ij,...j->...i', fx_full, x_full)
-                   - np.einsum('...ij,...j->...i', fu_full, us)
-                   - np.einsum('...ij,...j->...i', fv_full, vs))
-        return Linearization(fx=fx, fu=fu, fv=fv, dx_dp=dx_dp, x_next=x_next, fx_full=fx_full,
-                             fu_full=fu_full, fv_full=fv_full, fc_full=fc_full)
+        fc_full = (x_next - np.einsum('...ij,...j->...i', dfdx_full, x_full)
+                   - np.einsum('...ij,...j->...i', dfdu_full, us)
+                   - np.einsum('...ij,...j->...i', dfdv_full, vs))
+        return Linearization(dfdx=dfdx, dfdu=dfdu, dfdv=dfdv, dx_dp=dx_dp, x_next=x_next,
+                             dfdx_full=dfdx_full, dfdu_full=dfdu_full, dfdv_full=dfdv_full,
+                             fc_full=fc_full)
 
     # ---------------------------------------------------------------- metrics and rendering
     def metrics(self, xs: np.ndarray) -> dict[str, np.ndarray]:

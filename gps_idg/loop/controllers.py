@@ -287,8 +287,8 @@ class LocalControllers:
             iterations=np.array([pick("iterations", m, 0) for m in range(self.M)]),
             converged=np.array([pick("converged", m, False) for m in range(self.M)]),
             inactive=np.array([pick("inactive", m, False) for m in range(self.M)]),
-            mu=np.stack([pick("mu", m, np.full((T, dXU), np.nan)) for m in range(self.M)]),
-            sigma=np.stack([pick("sigma", m, np.full((T, dXU, dXU), np.nan)) for m in range(self.M)]),
+            xu_mean=np.stack([pick("xu_mean", m, np.full((T, dXU), np.nan)) for m in range(self.M)]),
+            xu_cov=np.stack([pick("xu_cov", m, np.full((T, dXU, dXU), np.nan)) for m in range(self.M)]),
         )
 
     def game_step(self, reference: LinearGaussianPolicy, Cm: np.ndarray, cv: np.ndarray,
@@ -349,8 +349,8 @@ class LocalControllers:
             inactive=np.array([pick("inactive", m, False) for m in M]),
             bounded=np.array([pick("bounded", m, False) for m in M]),
             unbounded_eta=np.array([pick("unbounded_eta", m, np.nan) for m in M], dtype=float),
-            mu=np.stack([pick("mu", m, np.full((T, dZ), np.nan)) for m in M]),
-            sigma=np.stack([pick("sigma", m, np.full((T, dZ, dZ), np.nan)) for m in M]),
+            z_mean=np.stack([pick("z_mean", m, np.full((T, dZ), np.nan)) for m in M]),
+            z_cov=np.stack([pick("z_cov", m, np.full((T, dZ, dZ), np.nan)) for m in M]),
         )
 
     # ---------------------------------------------------------------- checkpointing

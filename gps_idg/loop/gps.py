@@ -157,9 +157,9 @@ class GPS:
     def _targets(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local controllers' mean actions [M, N, T, dU] at X [M, N, T, dX] and precisions."""
         c = self.local.controllers
-        mu = np.einsum("mtij,mntj->mnti", c.K, X) + c.k[:, None]
+        tgt_mean = np.einsum("mtij,mntj->mnti", c.K, X) + c.k[:, None]
         prc = np.broadcast_to(c.inv_pol_covar[:, None], X.shape[:3] + (self.dU, self.dU))
-        return mu, prc
+        return tgt_mean, prc
 
     def _s_step(self, X: np.ndarray, remember: bool = False) -> dict[str, float]:
         """Train the network on the local controllers' actions at X and, with
@@ -175,15 +175,15 @@ class GPS:
         if self.config.sstep_policy_states and self.policy_states is not None:
             X = np.concatenate([X, self.policy_states], axis=1)
         with np.errstate(invalid="ignore"):
-            mu, prc = self._targets(X)
+            tgt_mean, prc = self._targets(X)
             seed = int(self.rng.integers(2**31))
             obs = self.observation(X)
         good = np.isfinite(X).all(axis=(-2, -1))  # [M, N'] rollouts to learn from
         if not good.all():  # a condition without accepted samples yet: its rollouts are NaN
             if not good.any():
                 return {"losses/policy": float("nan"), "losses/policy_initial": float("nan")}
-            obs, mu, prc = obs[good], mu[good], prc[good]
-        res = self.policy.fit(obs, mu, prc, seed=seed, config=cfg)
+            obs, tgt_mean, prc = obs[good], tgt_mean[good], prc[good]
+        res = self.policy.fit(obs, tgt_mean, prc, seed=seed, config=cfg)
         first = float(res.losses[0]) if res.losses.size else float("nan")
         return {"losses/policy": res.final_loss, "losses/policy_initial": first}
 
@@ -202,8 +202,8 @@ class GPS:
                 backup = copy.deepcopy(prior)  # the update changes its buffer and mixture in place
                 try:
                     prior.update(X[m], lambda o: self.policy.prob(o)[0], obs=obs[m])
-                    pol_mu, pol_sig = self.policy.prob(obs[m])
-                    lin = prior.fit(X[m], pol_mu, pol_sig)
+                    pol_mean, pol_sig = self.policy.prob(obs[m])
+                    lin = prior.fit(X[m], pol_mean, pol_sig)
                     if not all(np.all(np.isfinite(a)) for a in (lin.pol_K, lin.pol_k, lin.pol_S)):
                         raise FloatingPointError("the linearised policy is not finite")
                 except _FAULTS as err:

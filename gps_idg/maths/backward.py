@@ -111,18 +111,18 @@ def q_blocks(Fm, fv, Cm, cv, Vxx, Vx) -> tuple[np.ndarray, np.ndarray]:
 
 
 def expected_change(k: np.ndarray, Qw: np.ndarray, Qww: np.ndarray) -> np.ndarray:
-    """[..., T, 2]: [k' Q_w, 0.5 k' Q_ww k], the expected change alpha dV0 + alpha^2 dV1 of a
+    """[..., T, 2]: [k' Q_w, 0.5 k' Q_ww k], the expected change of J, alpha dJ0 + alpha^2 dJ1, of a
     step alpha along the feedforward k [..., T, dW]."""
     d0 = np.einsum("...i,...i->...", k, Qw)
     d1 = 0.5 * np.einsum("...i,...ij,...j->...", k, Qww, k)
     return np.stack([d0, d1], axis=-1)
 
 
-def value_constants(fv: np.ndarray, Vxx: np.ndarray, Vx: np.ndarray, dV: np.ndarray) -> np.ndarray:
-    """Vc [..., T+1]: Vc_T = 0, Vc_t = Vc_{t+1} + fv'Vx' + 0.5 fv'Vxx' fv + dV0 + dV1."""
+def value_constants(fv: np.ndarray, Vxx: np.ndarray, Vx: np.ndarray, dJ: np.ndarray) -> np.ndarray:
+    """Vc [..., T+1]: Vc_T = 0, Vc_t = Vc_{t+1} + fv'Vx' + 0.5 fv'Vxx' fv + dJ0 + dJ1."""
     Vn = Vxx[..., 1:, :, :]
     step = (np.einsum("...i,...i->...", fv, Vx[..., 1:, :])
-            + 0.5 * np.einsum("...i,...ij,...j->...", fv, Vn, fv) + dV.sum(-1))
+            + 0.5 * np.einsum("...i,...ij,...j->...", fv, Vn, fv) + dJ.sum(-1))
     Vc = np.zeros(step.shape[:-1] + (step.shape[-1] + 1,))
     Vc[..., :-1] = np.cumsum(step[..., ::-1], axis=-1)[..., ::-1]
     return Vc

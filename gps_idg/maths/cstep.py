@@ -102,10 +102,10 @@ class CStepResult:
     inactive: np.ndarray
     """[...] bool: accepted with KL < epsilon at the smallest admissible eta (min_eta, or the
     smallest eta found with Q~_uu positive definite)."""
-    mu: np.ndarray
+    xu_mean: np.ndarray
     """[..., T, dXU] state-action means of the new controller under the fitted dynamics."""
-    sigma: np.ndarray
-    """[..., T, dXU, dXU] state-action covariances of the new controller under the fitted dynamics."""
+    xu_cov: np.ndarray
+    """[..., T, dXU, dXU] state-action covariances of the new controller under the dynamics."""
 
 
 @dataclass(frozen=True)
@@ -362,16 +362,16 @@ class _LQROracle:
         return ~ok, np.zeros(idx.size, dtype=bool), gains
 
     def evaluate(self, idx: np.ndarray, gains: dual.Rows) -> tuple[np.ndarray, dual.Rows]:
-        """(KL [b], the rows K, k, S = pol_covar, mu, sigma of the new controllers)."""
+        """(KL [b], the rows K, k, S = pol_covar, xu_mean, xu_cov of the new controllers)."""
         p = self.p
         K, k, chol = gains["K"], gains["k"], gains["chol"]
         S = _precision_to_covar(chol)
-        mu, sigma = lqr.forward_gaussian(K, k, S, p.Fm[idx], p.fv[idx], p.dyn_covar[idx],
-                                         p.x0mu[idx], p.x0sigma[idx])
+        xu_mean, xu_cov = lqr.forward_gaussian(K, k, S, p.Fm[idx], p.fv[idx], p.dyn_covar[idx],
+                                               p.x0mu[idx], p.x0sigma[idx])
         new = lqr.LinearGaussianGains(K=K, k=k, inv_pol_covar=chol @ np.swapaxes(chol, -1, -2))
         ref = lqr.LinearGaussianGains(K=p.Kr[idx], k=p.kr[idx], inv_pol_covar=p.Pr[idx])
-        kl = lqr.traj_kl(new, ref, mu, sigma).sum(axis=-1)
-        return kl, {"K": K, "k": k, "S": S, "mu": mu, "sigma": sigma}
+        kl = lqr.traj_kl(new, ref, xu_mean, xu_cov).sum(axis=-1)
+        return kl, {"K": K, "k": k, "S": S, "xu_mean": xu_mean, "xu_cov": xu_cov}
 
 
 def kl_constrained_step(
@@ -423,30 +423,30 @@ def kl_constrained_step(
         iterations=p.unflat(res.iterations),
         converged=p.unflat(res.converged),
         inactive=p.unflat(res.inactive),
-        mu=s["mu"],
-        sigma=s["sigma"],
+        xu_mean=s["xu_mean"],
+        xu_cov=s["xu_cov"],
     )
 
 
 # ---------------------------------------------------------------------- cost estimates, step size
 def estimate_cost(
-    Cm: np.ndarray, cv: np.ndarray, mu: np.ndarray, sigma: np.ndarray, cc: np.ndarray | float = 0.0
+    Cm: np.ndarray, cv: np.ndarray, mean: np.ndarray, cov: np.ndarray, cc: np.ndarray | float = 0.0
 ) -> np.ndarray:
     """Expected quadratic cost per step of a Gaussian state-action distribution.
 
-    E[0.5 y' Cm y + y' cv + cc] = cc + 0.5 tr(Cm sigma) + 0.5 mu' Cm mu + mu' cv, y ~ N(mu, sigma).
+    E[0.5 y' Cm y + y' cv + cc] = cc + 0.5 tr(Cm cov) + 0.5 mean' Cm mean + mean' cv, y ~ N(mean, cov).
 
     Args:
         Cm, cv: [..., T, dXU, dXU], [..., T, dXU].
-        mu, sigma: [..., T, dXU], [..., T, dXU, dXU] (``lqr.forward_gaussian``).
+        mean, cov: [..., T, dXU], [..., T, dXU, dXU]: ``xu_mean``, ``xu_cov`` (or a game's z's).
         cc: constant term [..., T] (or scalar) of the cost expansion.
 
     Returns:
         [..., T] expected cost at each step (GPS's Laplace estimate ``estimate_cost``).
     """
-    quad = np.einsum("...i,...ij,...j->...", mu, Cm, mu)
-    tr = np.einsum("...ij,...ji->...", Cm, sigma)
-    return cc + 0.5 * tr + 0.5 * quad + np.einsum("...i,...i->...", mu, cv)
+    quad = np.einsum("...i,...ij,...j->...", mean, Cm, mean)
+    tr = np.einsum("...ij,...ji->...", Cm, cov)
+    return cc + 0.5 * tr + 0.5 * quad + np.einsum("...i,...i->...", mean, cv)
 
 
 def laplace_cost(
@@ -457,11 +457,11 @@ def laplace_cost(
     ``policy`` has K, k, pol_covar; ``dynamics`` has Fm, fv, dyn_covar, x0mu, x0sigma; Cm, cv,
     cc as in ``estimate_cost``. Returns sum_t estimate_cost(...).
     """
-    mu, sigma = lqr.forward_gaussian(
+    xu_mean, xu_cov = lqr.forward_gaussian(
         policy.K, policy.k, policy.pol_covar,
         dynamics.Fm, dynamics.fv, dynamics.dyn_covar, dynamics.x0mu, dynamics.x0sigma,
     )
-    return estimate_cost(Cm, cv, mu, sigma, cc).sum(axis=-1)
+    return estimate_cost(Cm, cv, xu_mean, xu_cov, cc).sum(axis=-1)
 
 
 def step_improvements(

@@ -19,9 +19,10 @@ dyn_covar          [..., T, dX, dX]            covariance of w_t
 x0mu, x0sigma      [..., dX], [..., dX, dX]    initial-state distribution
 =================  ==========================  ===============================================
 
-Per fitted step (docs/dynamics.md): (mu, sigma) = ``priors.niw_map`` of the N transitions under
-the prior at that step, then (Fm_t, fv_t, dyn_covar_t) = ``priors.condition_gaussian(mu, sigma,
-dX + dU, regularization)``; the initial state by ``fit_initial_state``.
+Per fitted step (docs/dynamics.md): (mean, sigma) = ``priors.niw_map`` of the N transitions
+under the prior at that step, then (Fm_t, fv_t, dyn_covar_t) =
+``priors.condition_gaussian(mean, sigma, dX + dU, regularization)``; the initial state by
+``fit_initial_state``.
 
 No Python loop runs over time steps or samples: every step is one slice of a batched solve.
 """
@@ -70,7 +71,7 @@ class DynamicsConfig:
     """Floor on the diagonal of x0sigma (units of the state squared)."""
     mean: MeanMode = "empirical"
     """Mean of the joint Gaussian: "empirical" (the sample mean, as GPS) or "posterior" (the NIW
-    posterior mean (m mu0 + N xbar) / (m + N), which with sigma is the joint posterior mode)."""
+    posterior mean (m mean0 + N xbar) / (m + N), which with sigma is the joint posterior mode)."""
     prior: GMMPriorConfig | None = GMMPriorConfig()
     """Mixture prior used by ``DynamicsModel``; None fits without a prior (ridge least squares)."""
     single_thread_blas: bool = True
@@ -174,7 +175,7 @@ class LinearGaussianDynamics:
 
 def _stack_priors(priors: Sequence[NIWPrior]) -> NIWPrior:
     return NIWPrior(
-        mu0=np.stack([p.mu0 for p in priors]),
+        mean0=np.stack([p.mean0 for p in priors]),
         Phi=np.stack([p.Phi for p in priors]),
         m=np.stack([np.asarray(p.m) for p in priors]),
         n0=np.stack([np.asarray(p.n0) for p in priors]),
@@ -188,7 +189,7 @@ def fit_initial_state(
 
     x0mu = mean; without a prior x0sigma = diag(max(var, initial_state_var)). With a prior,
     the MAP formula of ``niw_map`` applied to the diagonal sample covariance,
-    (Phi + N diag(var) + N m/(N + m) (x0mu - mu0)(x0mu - mu0)') / (N + n0), floored on the
+    (Phi + N diag(var) + N m/(N + m) (x0mu - mean0)(x0mu - mean0)') / (N + n0), floored on the
     diagonal at ``initial_state_var``.
     """
     X0 = np.asarray(X0, dtype=float)
@@ -200,7 +201,7 @@ def fit_initial_state(
         return x0mu, np.maximum(var, initial_state_var)[..., None, :] * eye
     m = np.asarray(prior.m, dtype=float)[..., None, None]
     n0 = np.asarray(prior.n0, dtype=float)[..., None, None]
-    d0 = x0mu - prior.mu0
+    d0 = x0mu - prior.mean0
     sigma = (prior.Phi + N * var[..., None, :] * eye + (N * m / (N + m)) * (d0[..., :, None] * d0[..., None, :])) / (N + n0)
     diag = np.einsum("...ii->...i", sigma)
     sigma = sigma + np.maximum(initial_state_var - diag, 0.0)[..., None, :] * eye
@@ -245,8 +246,8 @@ def _fit_dynamics(X, U, prior, config: DynamicsConfig) -> LinearGaussianDynamics
             raise ValueError(f"{len(prior)} priors for X of shape {X.shape}: need X [M, N, T, dX]")
         niw = _stack_priors([p.evaluate(X[i], U[i]) for i, p in enumerate(prior)])
         x0prior = _stack_priors([p.initial_state() for p in prior])
-    mu, sigma = niw_map(z, niw, config.mean)
-    F, f, cov = condition_gaussian(mu, sigma, dX + dU, config.regularization)
+    mean, sigma = niw_map(z, niw, config.mean)
+    F, f, cov = condition_gaussian(mean, sigma, dX + dU, config.regularization)
     if Tp < T:  # GPS convention: the last step has no successor state
         pad = [(0, 0)] * (F.ndim - 3) + [(0, T - Tp), (0, 0), (0, 0)]
         F, cov = np.pad(F, pad), np.pad(cov, pad)

@@ -82,7 +82,7 @@ class GameCStepConfig(CStepConfig):
     "schur" = inv(Q~_uu - Q~_uv Q~_vv^-1 Q~_vu) (smaller: as if v reacted to the sampled u)."""
     adversary_covar: float = 1e-4
     """Variance (v units squared) of the adversary's exploration noise, times the identity [dV, dV];
-    it is part of the returned adversary and of the closed-loop marginals (mu, sigma, KL)."""
+    it is part of the returned adversary and of the closed-loop marginals (z_mean, z_cov, KL)."""
     raise_unbounded: bool = False
     """Raise ``UnboundedAdversaryError`` where no eta gives a bounded game, instead of flagging
     ``bounded = False`` in the result."""
@@ -114,9 +114,9 @@ class GameSaddle:
     """[..., T] bool: Q~_uu positive definite (``GameResult.u_ok``)."""
     v_ok: np.ndarray
     """[..., T] bool: Q~_vv negative definite (``GameResult.v_ok``)."""
-    mu: np.ndarray
+    z_mean: np.ndarray
     """[..., T, dZ] closed-loop means of z = [x; u; v] under the fitted dynamics."""
-    sigma: np.ndarray
+    z_cov: np.ndarray
     """[..., T, dZ, dZ] closed-loop covariances of z."""
     game: GameResult
     """The backward pass of the augmented game (value, Q, gains) in the coordinates [x; du; v]
@@ -154,9 +154,9 @@ class GameCStepResult:
     C-step): the policy is then the reference controller, the adversary zero, kl 0."""
     unbounded_eta: np.ndarray
     """[...] smallest eta at which the adversary's problem was found unbounded (inf if never)."""
-    mu: np.ndarray
+    z_mean: np.ndarray
     """[..., T, dZ] closed-loop means of z = [x; u; v] of the returned pair."""
-    sigma: np.ndarray
+    z_cov: np.ndarray
     """[..., T, dZ, dZ] closed-loop covariances of z of the returned pair."""
 
 
@@ -220,7 +220,7 @@ def _closed_loop(
     + fv + Fv kv + w + Fv nu, then ``lqr.forward_gaussian`` with the u controller (K, k, S).
 
     Returns:
-        (mu [b, T, dZ], sigma [b, T, dZ, dZ], kl [b]).
+        (z_mean [b, T, dZ], z_cov [b, T, dZ, dZ], kl [b]).
     """
     dX, dU = p.dX, p.dU
     dXU = dX + dU
@@ -229,18 +229,18 @@ def _closed_loop(
     F_cl = np.concatenate([Fx + Fv @ Kv, Fu], axis=-1)
     f_cl = p.fv[idx] + np.einsum("...ij,...j->...i", Fv, kv)
     W_cl = p.dyn_covar[idx] + Fv @ Sv @ np.swapaxes(Fv, -1, -2)
-    mu_xu, sigma_xu = lqr.forward_gaussian(K, k, S, F_cl, f_cl, W_cl, p.x0mu[idx], p.x0sigma[idx])
+    xu_mean, xu_cov = lqr.forward_gaussian(K, k, S, F_cl, f_cl, W_cl, p.x0mu[idx], p.x0sigma[idx])
     new = lqr.LinearGaussianGains(K=K, k=k, inv_pol_covar=chol_prec @ np.swapaxes(chol_prec, -1, -2))
     ref = lqr.LinearGaussianGains(K=p.Kr[idx], k=p.kr[idx], inv_pol_covar=p.Pr[idx])
-    kl = lqr.traj_kl(new, ref, mu_xu, sigma_xu).sum(axis=-1)
+    kl = lqr.traj_kl(new, ref, xu_mean, xu_cov).sum(axis=-1)
     # v = Kv x + kv + nu with nu independent of (x, u): append its moments to the [x; u] ones.
-    m_x = mu_xu[..., :dX]
-    cov_v_xu = Kv @ sigma_xu[..., :dX, :]  # [b, T, dV, dXU]
-    mu = np.concatenate([mu_xu, np.einsum("...ij,...j->...i", Kv, m_x) + kv], axis=-1)
+    m_x = xu_mean[..., :dX]
+    cov_v_xu = Kv @ xu_cov[..., :dX, :]  # [b, T, dV, dXU]
+    z_mean = np.concatenate([xu_mean, np.einsum("...ij,...j->...i", Kv, m_x) + kv], axis=-1)
     cov_vv = cov_v_xu[..., :dX] @ np.swapaxes(Kv, -1, -2) + Sv
-    top = np.concatenate([sigma_xu, np.swapaxes(cov_v_xu, -1, -2)], axis=-1)
+    top = np.concatenate([xu_cov, np.swapaxes(cov_v_xu, -1, -2)], axis=-1)
     bottom = np.concatenate([cov_v_xu, lqr.sym(cov_vv)], axis=-1)
-    return mu, np.concatenate([top, bottom], axis=-2), kl
+    return z_mean, np.concatenate([top, bottom], axis=-2), kl
 
 
 def _reference_pair(p: KLProblem, idx: np.ndarray):
@@ -285,7 +285,7 @@ def game_step_at_eta(
         chol[ok] = _u_precision_chol(p, game.Qtt[ok], config.u_covariance == "schur")
         S[ok] = _precision_to_covar(chol[ok])
         K[ok], k[ok], Kv[ok], kv[ok] = Ku_abs[ok], ku_abs[ok], game.Kv[ok], game.kv[ok]
-    mu, sigma, kl = _closed_loop(p, idx, K, k, S, chol, Kv, kv, Sv)
+    z_mean, z_cov, kl = _closed_loop(p, idx, K, k, S, chol, Kv, kv, Sv)
     kl = np.where(ok, kl, 0.0)
     unflat = p.unflat
     game_u = GameResult(**{f: (unflat(getattr(game, f)) if isinstance(getattr(game, f), np.ndarray)
@@ -294,7 +294,7 @@ def game_step_at_eta(
         policy=LinearGaussianPolicy(unflat(K), unflat(k), unflat(S)),
         adversary=LinearGaussianPolicy(unflat(Kv), unflat(kv), unflat(Sv)),
         kl=unflat(kl), bounded=unflat(ok), u_ok=game_u.u_ok, v_ok=game_u.v_ok,
-        mu=unflat(mu), sigma=unflat(sigma), game=game_u,
+        z_mean=unflat(z_mean), z_cov=unflat(z_cov), game=game_u,
     )
 
 
@@ -320,19 +320,19 @@ class _GameOracle:
                               "chol": _u_precision_chol(self.p, game.Qtt[ok], self.schur)}
 
     def evaluate(self, idx: np.ndarray, gains: dual.Rows) -> tuple[np.ndarray, dual.Rows]:
-        """(KL [b], the rows K, k, S, Kv, kv, mu, sigma of the pairs)."""
+        """(KL [b], the rows K, k, S, Kv, kv, z_mean, z_cov of the pairs)."""
         g = gains
         S = _precision_to_covar(g["chol"])
-        mu, sigma, kl = _closed_loop(self.p, idx, g["K"], g["k"], S, g["chol"], g["Kv"], g["kv"],
-                                     self.Sv[idx])
-        return kl, {"K": g["K"], "k": g["k"], "S": S, "Kv": g["Kv"], "kv": g["kv"], "mu": mu,
-                    "sigma": sigma}
+        z_mean, z_cov, kl = _closed_loop(self.p, idx, g["K"], g["k"], S, g["chol"], g["Kv"],
+                                         g["kv"], self.Sv[idx])
+        return kl, {"K": g["K"], "k": g["k"], "S": S, "Kv": g["Kv"], "kv": g["kv"],
+                    "z_mean": z_mean, "z_cov": z_cov}
 
     def reference_rows(self, idx: np.ndarray) -> dual.Rows:
         """The rows of entries idx without a bounded pass: pbar, a zero adversary, their marginals."""
         K, k, S, chol, Kv, kv = _reference_pair(self.p, idx)
-        mu, sigma, _ = _closed_loop(self.p, idx, K, k, S, chol, Kv, kv, self.Sv[idx])
-        return {"K": K, "k": k, "S": S, "Kv": Kv, "kv": kv, "mu": mu, "sigma": sigma}
+        z_mean, z_cov, _ = _closed_loop(self.p, idx, K, k, S, chol, Kv, kv, self.Sv[idx])
+        return {"K": K, "k": k, "S": S, "Kv": Kv, "kv": kv, "z_mean": z_mean, "z_cov": z_cov}
 
 
 def kl_constrained_game_step(
@@ -408,6 +408,6 @@ def kl_constrained_game_step(
         inactive=p.unflat(res.inactive),
         bounded=p.unflat(res.solved),
         unbounded_eta=p.unflat(res.unbounded_eta),
-        mu=s["mu"],
-        sigma=s["sigma"],
+        z_mean=s["z_mean"],
+        z_cov=s["z_cov"],
     )

@@ -46,8 +46,8 @@ returned, so it is the exact value of that policy pair:
 
     Vxx = Qxx + Ku'Quu Ku + Kv'Qvv Kv + Ku'Qux + Qxu Ku + Kv'Qvx + Qxv Kv + Ku'Quv Kv + Kv'Qvu Ku
     Vx  = Qx + Ku'Qu + Kv'Qv + Ku'Quu ku + Kv'Qvv kv + Qxu ku + Qxv kv + Ku'Quv kv + Kv'Qvu ku
-    dV  = [ku'Qu + kv'Qv,  0.5 ku'Quu ku + 0.5 kv'Qvv kv + ku'Quv kv]
-    Vc  = Vc' + fv'Vx' + 0.5 fv'Vxx' fv + dV0 + dV1.
+    dJ  = [ku'Qu + kv'Qv,  0.5 ku'Quu ku + 0.5 kv'Qvv kv + ku'Quv kv]
+    Vc  = Vc' + fv'Vx' + 0.5 fv'Vxx' fv + dJ0 + dJ1.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ __all__ = ["GameResult", "game_backward", "critical_gamma", "CriticalGamma", "cl
 class GameResult:
     """Output of ``game_backward``. Shapes in the module notation block.
 
-    ``Vc``, ``Qtt``, ``Qt`` and ``dV`` are computed on first access, batched over all steps.
+    ``Vc``, ``Qtt``, ``Qt`` and ``dJ`` are computed on first access, batched over all steps.
     """
 
     Ku: np.ndarray
@@ -152,8 +152,8 @@ class GameResult:
         return self._q[1]
 
     @functools.cached_property
-    def dV(self) -> np.ndarray:
-        """[..., T, 2] coefficients of the expected change alpha dV0 + alpha^2 dV1 of a step
+    def dJ(self) -> np.ndarray:
+        """[..., T, 2] coefficients of the expected change alpha dJ0 + alpha^2 dJ1 of a step
         alpha: [kw' Q_w, 0.5 kw' Q_ww kw] with kw = [ku; kv] (includes ku' Q_uv kv)."""
         dX = self.Ku.shape[-1]
         return expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
@@ -161,12 +161,12 @@ class GameResult:
     @functools.cached_property
     def Vc(self) -> np.ndarray:
         """Game value constants [..., T+1]."""
-        return value_constants(self.fv, self.Vxx, self.Vx, self.dV)
+        return value_constants(self.fv, self.Vxx, self.Vx, self.dJ)
 
     @property
     def expected_change(self) -> np.ndarray:
-        """[..., 2] sums of ``dV`` over time."""
-        return self.dV.sum(axis=-2)
+        """[..., 2] sums of ``dJ`` over time."""
+        return self.dJ.sum(axis=-2)
 
 
 def game_backward(

@@ -7,7 +7,7 @@ symbol             shape                   meaning
 =================  ======================  ==================================================
 xs                 [T+1, dX]               nominal states x_0 .. x_T
 us, vs             [T, dU], [T, dV]        nominal controls (minimiser) and disturbances
-fx, fu, fv         [T, dX, dX|dU|dV]       dynamics Jacobians along the nominal trajectory
+dfdx, dfdu, dfdv   [T, dX, dX|dU|dV]       dynamics Jacobians along the nominal trajectory
 K, k               [T, dU, dX], [T, dU]    u player's feedback and feedforward (delta form)
 Kv, kv             [T, dV, dX], [T, dV]    v player's (iDG)
 J                  float                   total cost sum_t l_t(x_t, u_t, v_t) + l_T(x_T)
@@ -23,8 +23,8 @@ forward pass rolls out the real model with
     v_hat_t = v_t + alpha kv_t + Kv_t (x_hat_t - x_t)      (iDG only)
 
 for alpha in ``alphas`` (backtracking, largest first), and accepts the first step whose actual
-over expected change of J, z = (J_hat - J) / (alpha dV0 + alpha^2 dV1), exceeds ``c_accept``
-(the backward pass's ``dV``; for the game it includes the u-v cross term that the seed paper
+over expected change of J, z = (J_hat - J) / (alpha dJ0 + alpha^2 dJ1), exceeds ``c_accept``
+(the backward pass's ``dJ``; for the game it includes the u-v cross term that the seed paper
 omits). A candidate is rejected where an action exceeds 1e8 in magnitude, a next state is not
 finite (how a model reports a step it refuses) or J_hat is not finite. A failed backward pass
 (Q_uu + mu I not PD; for the game, the regularised solve of ``GameResult.solved`` failing) or a
@@ -78,8 +78,8 @@ class Model:
     """One step from a single state: (x [dX], u [dU], v [dV] or None) -> x' [dX]; a step the
     model refuses (a diverged simulation) gives a non-finite x'. What it raises propagates."""
     linearize: LinearizeFn
-    """(xs [T, dX], us [T, dU], vs [T, dV] or None) -> (fx [T, dX, dX], fu [T, dX, dU],
-    fv [T, dX, dV] or None), the Jacobians of step at each (x_t, u_t, v_t)."""
+    """(xs [T, dX], us [T, dU], vs [T, dV] or None) -> (dfdx [T, dX, dX], dfdu [T, dX, dU],
+    dfdv [T, dX, dV] or None), the Jacobians of step at each (x_t, u_t, v_t)."""
 
     @classmethod
     def from_env(cls, env: Any) -> Model:
@@ -88,7 +88,8 @@ class Model:
         A step the simulator refuses, where ``step_state`` raises the environment's
         ``PhysicsError`` (MuJoCo warned: the simulation diverged), gives an all-NaN x' [dX].
         Uses the full-state Jacobians of the environment's ``Linearization``
-        (``fx_full``, ``fu_full``, ``fv_full``: the physics Jacobians chained with the state map).
+        (``dfdx_full``, ``dfdu_full``, ``dfdv_full``: the physics Jacobians chained with the state
+        map).
         """
         refused = env.PhysicsError
 
@@ -100,7 +101,7 @@ class Model:
 
         def linearize(xs, us, vs):
             lin = env.linearize(xs, us, vs)
-            return lin.fx_full, lin.fu_full, (lin.fv_full if vs is not None else None)
+            return lin.dfdx_full, lin.dfdu_full, (lin.dfdv_full if vs is not None else None)
 
         return cls(step=step, linearize=linearize)
 
@@ -118,15 +119,15 @@ def fd_linearize(step: StepFn, eps: float = 1e-6) -> LinearizeFn:
 
     def linearize(xs, us, vs):
         T = us.shape[0]
-        fx, fu, fv = [], [], []
+        dfdx, dfdu, dfdv = [], [], []
         for t in range(T):
             x, u = xs[t], us[t]
             v = None if vs is None else vs[t]
-            fx.append(jac(lambda a: step(a, u, v), x))
-            fu.append(jac(lambda a: step(x, a, v), u))
+            dfdx.append(jac(lambda a: step(a, u, v), x))
+            dfdu.append(jac(lambda a: step(x, a, v), u))
             if vs is not None:
-                fv.append(jac(lambda a: step(x, u, a), v))
-        return np.stack(fx), np.stack(fu), (np.stack(fv) if vs is not None else None)
+                dfdv.append(jac(lambda a: step(x, u, a), v))
+        return np.stack(dfdx), np.stack(dfdu), (np.stack(dfdv) if vs is not None else None)
 
     return linearize
 
@@ -305,11 +306,11 @@ def lq_expansion(model: Model, cost: TrajectoryCost, xs: np.ndarray, us: np.ndar
     Returns (Fm [T, dX, dX+dW], Cm [T, dX+dW, dX+dW], cv [T, dX+dW], final derivatives at x_T),
     with w = u (``game`` False; v, if given, is a fixed input) or w = [u; v]; fv = 0.
     """
-    fx, fu, fv = model.linearize(xs[:-1], us, vs)
+    dfdx, dfdu, dfdv = model.linearize(xs[:-1], us, vs)
     run, fin = cost(xs, us, vs)
     if not game:
         run = run.minimiser()
-    Fm = np.concatenate([fx, fu] + ([fv] if game else []), axis=-1)
+    Fm = np.concatenate([dfdx, dfdu] + ([dfdv] if game else []), axis=-1)
     top = np.concatenate([run.lxx, np.swapaxes(run.lux, -1, -2)], axis=-1)
     Cm = np.concatenate([top, np.concatenate([run.lux, run.luu], axis=-1)], axis=-2)
     cv = np.concatenate([run.lx, run.lu], axis=-1)
@@ -380,7 +381,7 @@ def _line_search(model: Model, cost: TrajectoryCost, x0: np.ndarray, nominal: tu
                  bw: LQRResult | GameResult, game: bool, cfg: TrajOptConfig) -> tuple | None:
     """Backtracking over ``cfg.alphas``: the first accepted (alpha, (xs, us, vs), J), or None."""
     gains = _gains(bw, game)
-    dV0, dV1 = bw.dV.sum(axis=0)
+    dJ0, dJ1 = bw.dJ.sum(axis=0)
     tiny = 1e-12 * (1.0 + abs(J))
     for alpha in cfg.alphas:
         candidate = _forward(model, x0, nominal, alpha, gains)
@@ -390,7 +391,7 @@ def _line_search(model: Model, cost: TrajectoryCost, x0: np.ndarray, nominal: tu
             Jn = float(cost.total(*candidate))
         if not np.isfinite(Jn):
             continue
-        expected = alpha * dV0 + alpha**2 * dV1
+        expected = alpha * dJ0 + alpha**2 * dJ1
         actual = Jn - J
         # (a negligible expected change: iLQG accepts no increase, the game any change)
         ok = actual / expected > cfg.c_accept if abs(expected) > tiny else game or actual <= tiny

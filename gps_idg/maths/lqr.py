@@ -21,7 +21,7 @@ K, k                   [..., T, dU, dX], [..., T, dU]
                                                    controller mean u_t = K_t x_t + k_t
 pol_covar              [..., T, dU, dU]            controller covariance (= inverse of Q_uu in the
                                                    maximum-entropy / KL-constrained C-step)
-mu, sigma              [..., T, dXU], [..., T, dXU, dXU]
+xu_mean, xu_cov        [..., T, dXU], [..., T, dXU, dXU]
                                                    Gaussian state-action marginals
 =====================  ==========================  =============================================
 
@@ -38,8 +38,8 @@ Backward recursion (``lqr_backward``), from V_T given (zero unless ``Vxx_final``
     Vc_t  = Vc_{t+1} + fv' Vx_{t+1} + 0.5 fv' Vxx_{t+1} fv + 0.5 k' Q_uu k + k' Q_u
 
 All blocks use the unregularised Q_uu except the gain solve, as in Tassa et al. (2012), so
-Vxx/Vx are the exact quadratic value of the controller returned. ``dV[..., t] = [k' Q_u,
-0.5 k' Q_uu k]`` gives the expected cost change of a step alpha as alpha dV0 + alpha^2 dV1.
+Vxx/Vx are the exact quadratic value of the controller returned. ``dJ[..., t] = [k' Q_u,
+0.5 k' Q_uu k]`` gives the expected cost change of a step alpha as alpha dJ0 + alpha^2 dJ1.
 This is the LQ game of ``gps_idg.maths.idg`` without a maximiser (dV = 0): the readable
 reference ``gps_idg.maths.reference`` spells out both, one step at a time.
 
@@ -101,7 +101,7 @@ class LinearGaussianGains:
 class LQRResult:
     """Output of ``lqr_backward``. Shapes as in the module notation block.
 
-    ``Vc``, ``Qtt``, ``Qt``, ``Quu``, ``dV``, ``pol_covar`` (inverse of the regularised Q_uu) and
+    ``Vc``, ``Qtt``, ``Qt``, ``Quu``, ``dJ``, ``pol_covar`` (inverse of the regularised Q_uu) and
     ``chol_pol_covar`` (its lower Cholesky factor) are computed on first access, batched over
     all steps, from the stored inputs and values (the time loop keeps only what it needs).
     """
@@ -162,7 +162,7 @@ class LQRResult:
         return self._q[1]
 
     @functools.cached_property
-    def dV(self) -> np.ndarray:
+    def dJ(self) -> np.ndarray:
         """Expected-change coefficients [..., T, 2]: [k' Q_u, 0.5 k' Q_uu k] per step."""
         dX = self.K.shape[-1]
         return expected_change(self.k, self.Qt[..., dX:], self.Qtt[..., dX:, dX:])
@@ -170,7 +170,7 @@ class LQRResult:
     @functools.cached_property
     def Vc(self) -> np.ndarray:
         """Value constants [..., T+1] (absent cost constants excluded)."""
-        return value_constants(self.fv, self.Vxx, self.Vx, self.dV)
+        return value_constants(self.fv, self.Vxx, self.Vx, self.dJ)
 
     @functools.cached_property
     def pol_covar(self) -> np.ndarray:
@@ -184,8 +184,8 @@ class LQRResult:
 
     @property
     def expected_reduction(self) -> np.ndarray:
-        """[..., 2] sums of ``dV`` over time."""
-        return self.dV.sum(axis=-2)
+        """[..., 2] sums of ``dJ`` over time."""
+        return self.dJ.sum(axis=-2)
 
 
 def lqr_backward(
@@ -260,9 +260,9 @@ def forward_gaussian(
       x0mu, x0sigma: initial state mean [..., dX] and covariance [..., dX, dX].
 
     Returns:
-      (mu [..., T, dXU], sigma [..., T, dXU, dXU]) with, at each t,
-      mu_t = [m; K m + k], sigma_t = [[S, S K'], [K S, K S K' + pol_covar]] for the state
-      marginal N(m, S), and m_{t+1} = Fm mu_t + fv, S_{t+1} = Fm sigma_t Fm' + dyn_covar_t.
+      (xu_mean [..., T, dXU], xu_cov [..., T, dXU, dXU]) with, at each t,
+      xu_mean_t = [m; K m + k], xu_cov_t = [[S, S K'], [K S, K S K' + pol_covar]] for the state
+      marginal N(m, S), and m_{t+1} = Fm xu_mean_t + fv, S_{t+1} = Fm xu_cov_t Fm' + dyn_covar_t.
     """
     K, k, pol_covar, Fm, fv, dyn_covar, x0mu, x0sigma = (
         np.asarray(a, dtype=float) for a in (K, k, pol_covar, Fm, fv, dyn_covar, x0mu, x0sigma)
@@ -273,24 +273,24 @@ def forward_gaussian(
         dyn_covar.shape[:-3], x0mu.shape[:-1], x0sigma.shape[:-2],
     )
     dXU = dX + dU
-    mu = np.empty(lead + (T, dXU))
-    sigma = np.empty(lead + (T, dXU, dXU))
+    xu_mean = np.empty(lead + (T, dXU))
+    xu_cov = np.empty(lead + (T, dXU, dXU))
     m = np.broadcast_to(x0mu, lead + (dX,))
     S = np.broadcast_to(x0sigma, lead + (dX, dX))
     for t in range(T):
         Kt = K[..., t, :, :]
         SKt = S @ np.swapaxes(Kt, -1, -2)
-        mu[..., t, :dX] = m
-        mu[..., t, dX:] = (Kt @ m[..., None])[..., 0] + k[..., t, :]
-        sigma[..., t, :dX, :dX] = S
-        sigma[..., t, :dX, dX:] = SKt
-        sigma[..., t, dX:, :dX] = np.swapaxes(SKt, -1, -2)
-        sigma[..., t, dX:, dX:] = Kt @ SKt + pol_covar[..., t, :, :]
+        xu_mean[..., t, :dX] = m
+        xu_mean[..., t, dX:] = (Kt @ m[..., None])[..., 0] + k[..., t, :]
+        xu_cov[..., t, :dX, :dX] = S
+        xu_cov[..., t, :dX, dX:] = SKt
+        xu_cov[..., t, dX:, :dX] = np.swapaxes(SKt, -1, -2)
+        xu_cov[..., t, dX:, dX:] = Kt @ SKt + pol_covar[..., t, :, :]
         if t < T - 1:
             F = Fm[..., t, :, :]
-            m = (F @ mu[..., t, :, None])[..., 0] + fv[..., t, :]
-            S = sym(F @ sigma[..., t, :, :] @ np.swapaxes(F, -1, -2) + dyn_covar[..., t, :, :])
-    return mu, sigma
+            m = (F @ xu_mean[..., t, :, None])[..., 0] + fv[..., t, :]
+            S = sym(F @ xu_cov[..., t, :, :] @ np.swapaxes(F, -1, -2) + dyn_covar[..., t, :, :])
+    return xu_mean, xu_cov
 
 
 def _unpack_controller(c: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -318,23 +318,24 @@ def _unpack_controller(c: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     return K, k, prec, logdet_cov
 
 
-def _expected_loglik(K, k, prec, logdet_cov, mu, sigma):
-    """E_{[x;u] ~ N(mu, sigma)} [log N(u; K x + k, cov)] + 0.5 dU log(2 pi), batched [..., T]."""
+def _expected_loglik(K, k, prec, logdet_cov, xu_mean, xu_cov):
+    """E_{[x;u] ~ N(xu_mean, xu_cov)} [log N(u; K x + k, cov)] + 0.5 dU log(2 pi), batched
+    [..., T]."""
     dU, dX = K.shape[-2:]
     A = np.concatenate([-K, np.broadcast_to(np.eye(dU), K.shape[:-1] + (dU,))], axis=-1)
-    r = (A @ mu[..., None])[..., 0] - k
-    ASA = A @ sigma @ np.swapaxes(A, -1, -2)
+    r = (A @ xu_mean[..., None])[..., 0] - k
+    ASA = A @ xu_cov @ np.swapaxes(A, -1, -2)
     quad = np.einsum("...i,...ij,...j->...", r, prec, r) + np.einsum("...ij,...ji->...", prec, ASA)
     return -0.5 * quad - 0.5 * logdet_cov
 
 
 def traj_kl(
-    new: Any, prev: Any, mu: np.ndarray, sigma: np.ndarray, *, clip: bool = True
+    new: Any, prev: Any, xu_mean: np.ndarray, xu_cov: np.ndarray, *, clip: bool = True
 ) -> np.ndarray:
     """Per-step KL divergence between two linear-Gaussian controllers under given marginals.
 
-    kl_t = E_{[x;u] ~ N(mu_t, sigma_t)} [log p_new(u | x) - log p_prev(u | x)], GPS's
-    ``traj_distr_kl``. When (mu, sigma) are the new controller's own marginals (from
+    kl_t = E_{[x;u] ~ N(xu_mean_t, xu_cov_t)} [log p_new(u | x) - log p_prev(u | x)], GPS's
+    ``traj_distr_kl``. When (xu_mean, xu_cov) are the new controller's own marginals (from
     ``forward_gaussian``) this is E_x KL(p_new(.|x) || p_prev(.|x)) >= 0 exactly, the
     per-step term of KL(p_new(tau) || p_prev(tau)) under shared dynamics.
 
@@ -343,25 +344,26 @@ def traj_kl(
         ``inv_pol_covar`` (used if present and not None) or ``pol_covar`` (LQRResult,
         LinearGaussianGains, policy objects). Shapes [..., T, dU, dX], [..., T, dU],
         [..., T, dU, dU].
-      mu, sigma: state-action marginals [..., T, dXU], [..., T, dXU, dXU].
+      xu_mean, xu_cov: state-action marginals [..., T, dXU], [..., T, dXU, dXU].
       clip: clip negative values (rounding) at zero, as GPS does.
 
     Returns:
       kl [..., T].
     """
-    mu = np.asarray(mu, dtype=float)
-    sigma = np.asarray(sigma, dtype=float)
+    xu_mean = np.asarray(xu_mean, dtype=float)
+    xu_cov = np.asarray(xu_cov, dtype=float)
     Kn, kn, Pn, ldn = _unpack_controller(new)
     Kp, kp, Pp, ldp = _unpack_controller(prev)
-    kl = _expected_loglik(Kn, kn, Pn, ldn, mu, sigma) - _expected_loglik(Kp, kp, Pp, ldp, mu, sigma)
+    kl = (_expected_loglik(Kn, kn, Pn, ldn, xu_mean, xu_cov)
+          - _expected_loglik(Kp, kp, Pp, ldp, xu_mean, xu_cov))
     return np.maximum(kl, 0.0) if clip else kl
 
 
-def traj_kl_closed_form(new: Any, prev: Any, x_mu: np.ndarray, x_sigma: np.ndarray) -> np.ndarray:
-    """E_{x ~ N(x_mu, x_sigma)} KL(N(K_n x + k_n, S_n) || N(K_p x + k_p, S_p)) per step [..., T].
+def traj_kl_closed_form(new: Any, prev: Any, x_mean: np.ndarray, x_cov: np.ndarray) -> np.ndarray:
+    """E_{x ~ N(x_mean, x_cov)} KL(N(K_n x + k_n, S_n) || N(K_p x + k_p, S_p)) per step [..., T].
 
     0.5 [tr(P_p S_n) - dU + logdet S_p - logdet S_n + E (dK x + dk)' P_p (dK x + dk)] with
-    dK = K_n - K_p, dk = k_n - k_p, P_p = S_p^-1; x_mu [..., T, dX], x_sigma [..., T, dX, dX].
+    dK = K_n - K_p, dk = k_n - k_p, P_p = S_p^-1; x_mean [..., T, dX], x_cov [..., T, dX, dX].
     A second, independent formula for ``traj_kl`` (equal when the marginals are the new
     controller's own).
     """
@@ -370,7 +372,7 @@ def traj_kl_closed_form(new: Any, prev: Any, x_mu: np.ndarray, x_sigma: np.ndarr
     dU = Kn.shape[-2]
     Sn = np.linalg.inv(Pn)
     dK = Kn - Kp
-    dm = (dK @ np.asarray(x_mu)[..., None])[..., 0] + (kn - kp)
+    dm = (dK @ np.asarray(x_mean)[..., None])[..., 0] + (kn - kp)
     quad = np.einsum("...i,...ij,...j->...", dm, Pp, dm)
-    quad = quad + np.einsum("...ij,...ji->...", Pp, dK @ x_sigma @ np.swapaxes(dK, -1, -2))
+    quad = quad + np.einsum("...ij,...ji->...", Pp, dK @ x_cov @ np.swapaxes(dK, -1, -2))
     return 0.5 * (np.einsum("...ij,...ji->...", Pp, Sn) - dU + ldp - ldn + quad)

@@ -16,22 +16,23 @@ X                  [..., N, T(+1), dX]         states of N rollouts
 U                  [..., N, T, dU]             inputs (u, or the adversary's v: any "input")
 z_t                [..., N, T', D]             transitions [x_t; u_t; x_{t+1}], D = 2 dX + dU;
                                                T' = T if X has T+1 steps, else T - 1 (GPS)
-mu0, Phi, m, n0    [..., D], [..., D, D], [...] NIW hyperparameters (``NIWPrior``)
+mean0, Phi, m, n0  [..., D], [..., D, D], [...] NIW hyperparameters (``NIWPrior``)
 =================  ==========================  ===============================================
 
 Maths as implemented (docs/dynamics.md has the derivation):
 
-* Prior from the mixture (weights pi_k, means mu_k, covariances Sigma_k over points of
-  dimension D, fitted on P points): for the N points z_n of one time step, w_k = mean_n
-  p(k | z_n); mu0 = sum_k w_k mu_k; Sigma_mix = sum_k w_k (Sigma_k + (mu_k - mu0)(mu_k - mu0)');
+* Prior from the mixture (weights pi_k, means mean_k, covariances Sigma_k over points of
+  dimension D, fitted on P points): for the N points z_n of one time step, w_k = (1/N)
+  sum_n p(k | z_n); mean0 = sum_k w_k mean_k;
+  Sigma_mix = sum_k w_k (Sigma_k + (mean_k - mean0)(mean_k - mean0)');
   m = strength; n0 = strength * max(0, P - D - 2) / P; Phi = strength * Sigma_mix (GPS).
-* MAP fit (``niw_map``): xbar = mean_n z_n, S = (1/N) sum_n (z_n - xbar)(z_n - xbar)',
-  Psi_N = Phi + N S + (N m / (N + m)) (xbar - mu0)(xbar - mu0)',
-  sigma = Psi_N / (N + n0), mu = xbar ("empirical", GPS) or (m mu0 + N xbar) / (m + N)
-  ("posterior"). For NIW(mu0, kappa0=m, Psi0=Phi, nu0) this (with mean="posterior") is the
+* MAP fit (``niw_map``): xbar = (1/N) sum_n z_n, S = (1/N) sum_n (z_n - xbar)(z_n - xbar)',
+  Psi_N = Phi + N S + (N m / (N + m)) (xbar - mean0)(xbar - mean0)',
+  sigma = Psi_N / (N + n0), mean = xbar ("empirical", GPS) or (m mean0 + N xbar) / (m + N)
+  ("posterior"). For NIW(mean0, kappa0=m, Psi0=Phi, nu0) this (with mean="posterior") is the
   exact joint posterior mode when n0 = nu0 + D + 2.
 * Conditioning (``condition_gaussian``): with ``reg`` added to the input block,
-  F = sigma_yx sigma_xx^-1, f = mu_y - F mu_x, cov = sigma_yy - F sigma_xy.
+  F = sigma_yx sigma_xx^-1, f = mean_y - F mean_x, cov = sigma_yy - F sigma_xy.
 """
 
 from __future__ import annotations
@@ -97,13 +98,13 @@ def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class NIWPrior:
     """Normal-inverse-Wishart hyperparameters in GPS's parameterisation, batched over ``...``.
 
-    ``m`` weighs ``mu0`` against the empirical mean in the covariance (kappa0 of the NIW) and
+    ``m`` weighs ``mean0`` against the empirical mean in the covariance (kappa0 of the NIW) and
     ``n0`` counts pseudo-observations in the covariance denominator (nu0 + D + 2 of the NIW, so
     that ``niw_map`` returns the joint posterior mode). A zero prior (Phi = 0, m = n0 = 0) gives
     the maximum-likelihood Gaussian.
     """
 
-    mu0: np.ndarray
+    mean0: np.ndarray
     """Prior mean [..., D]."""
     Phi: np.ndarray
     """Prior scatter matrix [..., D, D] (already multiplied by the strength)."""
@@ -113,8 +114,8 @@ class NIWPrior:
     """Prior covariance weight [...] (pseudo-observations for the covariance), >= 0."""
 
     def __post_init__(self) -> None:
-        D = self.mu0.shape[-1]
-        lead = self.mu0.shape[:-1]
+        D = self.mean0.shape[-1]
+        lead = self.mean0.shape[:-1]
         if self.Phi.shape != lead + (D, D):
             raise ValueError(f"Phi has shape {self.Phi.shape}, expected {lead + (D, D)}")
         if np.shape(self.m) != lead or np.shape(self.n0) != lead:
@@ -128,13 +129,13 @@ def niw_map(
 
     Args:
       pts: points [..., N, D] (one Gaussian per leading index).
-      prior: NIW hyperparameters over the leading axes (mu0 [..., D], Phi [..., D, D],
+      prior: NIW hyperparameters over the leading axes (mean0 [..., D], Phi [..., D, D],
         m [...], n0 [...]), or None for the maximum-likelihood estimate.
-      mean: "empirical" (mu = sample mean, GPS) or "posterior" (mu = (m mu0 + N xbar)/(m + N)).
+      mean: "empirical" (the sample mean xbar, GPS) or "posterior" ((m mean0 + N xbar)/(m + N)).
 
     Returns:
-      (mu [..., D], sigma [..., D, D]) with
-      sigma = (Phi + N S + (N m / (N + m)) (xbar - mu0)(xbar - mu0)') / (N + n0),
+      (mean [..., D], sigma [..., D, D]) with
+      sigma = (Phi + N S + (N m / (N + m)) (xbar - mean0)(xbar - mean0)') / (N + n0),
       S the biased (1/N) sample covariance.
     """
     pts = np.asarray(pts, dtype=float)
@@ -146,39 +147,37 @@ def niw_map(
         return xbar, sym(scatter / N)
     m = np.asarray(prior.m, dtype=float)
     n0 = np.asarray(prior.n0, dtype=float)
-    d0 = xbar - prior.mu0
+    d0 = xbar - prior.mean0
     shrink = (N * m / (N + m))[..., None, None]
     psi = prior.Phi + scatter + shrink * _outer(d0, d0)
     sigma = sym(psi / (N + n0)[..., None, None])
     if mean == "empirical":
-        mu = xbar
-    elif mean == "posterior":
-        mu = (m[..., None] * prior.mu0 + N * xbar) / (m + N)[..., None]
-    else:
-        raise ValueError(f"mean must be 'empirical' or 'posterior', got {mean!r}")
-    return mu, sigma
+        return xbar, sigma
+    if mean == "posterior":
+        return (m[..., None] * prior.mean0 + N * xbar) / (m + N)[..., None], sigma
+    raise ValueError(f"mean must be 'empirical' or 'posterior', got {mean!r}")
 
 
 def condition_gaussian(
-    mu: np.ndarray, sigma: np.ndarray, d_in: int, reg: float = 0.0
+    mean: np.ndarray, sigma: np.ndarray, d_in: int, reg: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Condition a joint Gaussian over [a; b] on a (the first ``d_in`` entries), batched.
 
     Args:
-      mu: means [..., D]; sigma: covariances [..., D, D].
+      mean: means [..., D]; sigma: covariances [..., D, D].
       d_in: size of the conditioning block a.
       reg: added to the diagonal of the a-block before the solve.
 
     Returns:
       (F [..., dB, d_in], f [..., dB], cov [..., dB, dB]) with b | a ~ N(F a + f, cov),
-      F = sigma_ba (sigma_aa + reg I)^-1, f = mu_b - F mu_a, cov = sigma_bb - F sigma_ab.
+      F = sigma_ba (sigma_aa + reg I)^-1, f = mean_b - F mean_a, cov = sigma_bb - F sigma_ab.
     """
     s_aa = sigma[..., :d_in, :d_in]
     if reg:
         s_aa = s_aa + reg * np.eye(d_in)
     s_ab = sigma[..., :d_in, d_in:]
     F = np.swapaxes(np.linalg.solve(s_aa, s_ab), -1, -2)
-    f = mu[..., d_in:] - np.einsum("...ij,...j->...i", F, mu[..., :d_in])
+    f = mean[..., d_in:] - np.einsum("...ij,...j->...i", F, mean[..., :d_in])
     cov = sym(sigma[..., d_in:, d_in:] - F @ s_ab)
     return F, f, cov
 
@@ -347,28 +346,28 @@ class GaussianMixturePrior:
 
     def moments(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean [..., D] and covariance [..., D, D] of the mixture reweighted by w [..., K]:
-        mu = sum_k w_k mu_k, Sigma = sum_k w_k (Sigma_k + (mu_k - mu)(mu_k - mu)')."""
+        mean = sum_k w_k mean_k, Sigma = sum_k w_k (Sigma_k + (mean_k - mean)(mean_k - mean)')."""
         means, covs = self.gmm.means_, self.gmm.covariances_
         K, D = means.shape
-        mu = w @ means
-        diff = means - mu[..., None, :]  # [..., K, D]
+        mean = w @ means
+        diff = means - mean[..., None, :]  # [..., K, D]
         between = np.swapaxes(w[..., :, None] * diff, -1, -2) @ diff
         within = (w @ covs.reshape(K, D * D)).reshape(w.shape[:-1] + (D, D))
-        return mu, sym(within + between)
+        return mean, sym(within + between)
 
     def evaluate(self, pts: np.ndarray) -> NIWPrior:
         """NIW hyperparameters [...] for groups of points pts [..., N, D] (GPS semantics).
 
-        mu0, Sigma_mix = ``moments(weights_at(pts))``; m = strength,
+        mean0, Sigma_mix = ``moments(weights_at(pts))``; m = strength,
         n0 = strength * max(0, P - D - 2) / P, Phi = strength * Sigma_mix.
         """
         with self._blas():
-            mu0, sigma = self.moments(self.weights_at(pts))
+            mean0, sigma = self.moments(self.weights_at(pts))
         s = self.config.strength
-        D = mu0.shape[-1]
-        lead = mu0.shape[:-1]
+        D = mean0.shape[-1]
+        lead = mean0.shape[:-1]
         n0 = s * max(0.0, self.points - D - 2.0) / self.points
-        return NIWPrior(mu0=mu0, Phi=s * sigma, m=np.full(lead, float(s)), n0=np.full(lead, n0))
+        return NIWPrior(mean0=mean0, Phi=s * sigma, m=np.full(lead, float(s)), n0=np.full(lead, n0))
 
 
 @contextlib.contextmanager
@@ -431,7 +430,7 @@ class GMMPrior:
         return self.mixture.evaluate(z)
 
     def initial_state(self) -> NIWPrior:
-        """NIW prior on x0 from the buffer (GPS): mu0 = buffer mean of x0,
+        """NIW prior on x0 from the buffer (GPS): mean0 = buffer mean of x0,
         Phi = m diag(buffer variance of x0), m = strength * Nb, n0 = strength * dX."""
         if self.X is None:
             raise RuntimeError("the prior has no data yet")
@@ -439,7 +438,7 @@ class GMMPrior:
         s = self.config.strength
         m = s * x0.shape[0]
         return NIWPrior(
-            mu0=x0.mean(axis=0),
+            mean0=x0.mean(axis=0),
             Phi=m * np.diag(x0.var(axis=0)),
             m=np.asarray(float(m)),
             n0=np.asarray(float(s * x0.shape[1])),

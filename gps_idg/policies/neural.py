@@ -1,7 +1,7 @@
 """The global policy of GPS: a Gaussian MLP trained by precision-weighted regression (the S-step).
 
-pi(u | x) = N(mu_theta(x), diag(var)), with mu_theta an MLP (ReLU hidden layers, linear output)
-on the normalised state (x - obs_mean) / obs_std.
+pi(u | x) = N(mean_theta(x), diag(var)), with mean_theta an MLP (ReLU hidden layers, linear
+output) on the normalised state (x - obs_mean) / obs_std.
 
 S-step (GPS's ``policy_opt`` update). Given, for every sample n and step t of every condition,
 the state x_nt, the local controller's mean action  u_nt = K_t x_nt + k_t  and its precision
@@ -9,7 +9,8 @@ P_nt = inv(pol_covar_t), and optional weights w_nt:
 
 - weights are renormalised as GPS does: w <- w * (count / sum w), clipped at twice the median m
   of the weights above 1e-2, then divided by m (all ones stay all ones);
-- the loss of a minibatch B is  (1 / (2 |B|)) sum_{b in B} (u_b - mu(x_b))' w_b P_b (u_b - mu(x_b)),
+- the loss of a minibatch B is
+  (1 / (2 |B|)) sum_{b in B} (u_b - mean(x_b))' w_b P_b (u_b - mean(x_b)),
   plus weight decay (Adam's L2 term, = GPS's 0.005 * sum ||theta||^2 / 2 on all parameters);
 - Adam (``FusedAdam``: torch's fused CPU Adam kernel without the Optimizer wrapper, bit-identical
   to ``torch.optim.Adam(fused=True)``), fixed learning rate, minibatches drawn from permutations of the data made by a
@@ -206,7 +207,7 @@ class GaussianMLPPolicy(nn.Module):
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean action mu(x) [..., dU] of raw (unnormalised) states x [..., dX] (float32)."""
+        """Mean action mean(x) [..., dU] of raw (unnormalised) states x [..., dX] (float32)."""
         return self.net((x - self.obs_mean) / self.obs_std)
 
     def _mean_numpy(self, x: np.ndarray) -> np.ndarray:
@@ -218,7 +219,7 @@ class GaussianMLPPolicy(nn.Module):
             return self.forward(xt).numpy().astype(np.float64)
 
     def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
-        """Batched actions mu(x) + sqrt(var) * noise (the sampler's controller interface).
+        """Batched actions mean(x) + sqrt(var) * noise (the sampler's controller interface).
 
         Args:
             t: time index (unused: the policy is stationary; kept for the sampler's interface).
@@ -240,7 +241,7 @@ class GaussianMLPPolicy(nn.Module):
         return mean, covar
 
     def jacobian(self, X: np.ndarray) -> np.ndarray:
-        """d mu / d x [..., dU, dX] at raw states X [..., dX] (exact for the ReLU MLP, float64).
+        """d mean / d x [..., dU, dX] at raw states X [..., dX] (exact for the ReLU MLP, float64).
 
         Chains the layers' weights through the ReLU masks and the input normalisation:
         J = W_L D_{L-1} W_{L-1} ... D_1 W_1 diag(1 / obs_std).
@@ -266,17 +267,18 @@ class GaussianMLPPolicy(nn.Module):
     def fit(
         self,
         X: np.ndarray,
-        tgt_mu: np.ndarray,
+        tgt_mean: np.ndarray,
         tgt_prc: np.ndarray,
         tgt_wt: np.ndarray | None = None,
         seed: int = 0,
         config: SStepConfig = SStepConfig(),
     ) -> SStepResult:
-        """One S-step: precision-weighted regression of mu(x) onto the local controllers' actions.
+        """One S-step: precision-weighted regression of mean(x) onto the local controllers'
+        actions.
 
         Args:
             X: states [..., dX] (e.g. [M, N, T, dX]).
-            tgt_mu: local controllers' mean actions K_t x + k_t at those states [..., dU].
+            tgt_mean: local controllers' mean actions K_t x + k_t at those states [..., dU].
             tgt_prc: their precisions inv(pol_covar_t) [..., dU, dU].
             tgt_wt: weights [...] (None: all ones, as in MDGPS).
             seed: seed of the torch.Generator for the minibatch order.
@@ -288,7 +290,7 @@ class GaussianMLPPolicy(nn.Module):
         dX, dU = self.dX, self.dU
         X = np.asarray(X, dtype=np.float64).reshape(-1, dX)
         n = X.shape[0]
-        mu = np.asarray(tgt_mu, dtype=np.float64).reshape(n, dU)
+        target = np.asarray(tgt_mean, dtype=np.float64).reshape(n, dU)
         prc = np.asarray(tgt_prc, dtype=np.float64).reshape(n, dU, dU)
         wt = np.ones(n) if tgt_wt is None else normalise_weights(np.asarray(tgt_wt).reshape(n))
         if n < 1:
@@ -298,7 +300,7 @@ class GaussianMLPPolicy(nn.Module):
             self.obs_mean.copy_(torch.from_numpy(X.mean(axis=0)).float())
             self.obs_std.copy_(torch.from_numpy(np.maximum(X.std(axis=0), 1e-3)).float())
             self.normaliser_set.fill_(True)
-        losses, final, seconds = self._train(*self._training_tensors(X, mu, prc, wt), seed, config)
+        losses, final, seconds = self._train(*self._training_tensors(X, target, prc, wt), seed, config)
 
         A = (prc.sum(axis=0) + 2.0 * n * config.ent_reg * np.ones((dU, dU))) / wt.sum()
         var = 1.0 / np.diag(A)
@@ -307,12 +309,12 @@ class GaussianMLPPolicy(nn.Module):
             losses=losses.numpy().astype(np.float64), final_loss=final, var=var, seconds=seconds
         )
 
-    def _training_tensors(self, X: np.ndarray, mu: np.ndarray, prc: np.ndarray, wt: np.ndarray
+    def _training_tensors(self, X: np.ndarray, target: np.ndarray, prc: np.ndarray, wt: np.ndarray
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """What the training loop touches, precomputed in float32: the normalised states [n, dX],
         the targets [n, dU] and the weighted, symmetrised precisions [n, dU, dU]."""
         Xt = ((torch.from_numpy(X).float() - self.obs_mean) / self.obs_std).contiguous()
-        Ut = torch.from_numpy(mu).float()
+        Ut = torch.from_numpy(target).float()
         Pw = wt[:, None, None] * prc
         Pt = torch.from_numpy(0.5 * (Pw + np.swapaxes(Pw, -1, -2))).float()
         return Xt, Ut, Pt

@@ -7,12 +7,12 @@ for the dynamics (``gps_idg.maths.priors``), it is regularised by a normal-inver
 prior read off a Gaussian mixture over [x, pi(x)], fitted on the last ``max_samples``
 trajectories of states with the policy's current mean actions at them (GPS's PolicyPriorGMM).
 
-Shapes: X [N, T, dX] states, pol_mu [N, T, dU] policy mean actions at X, pol_sig
+Shapes: X [N, T, dX] states, pol_mean [N, T, dU] policy mean actions at X, pol_sig
 [N, T, dU, dU] policy covariances; results pol_K [T, dU, dX], pol_k [T, dU], pol_S [T, dU, dU].
 
-Per step t, with z_n = [x_nt; pol_mu_nt] and the prior at those N points:
-(mu, sigma) = ``niw_map`` (the dynamics' MAP formula); (pol_K, pol_k, cond) =
-``condition_gaussian(mu, sigma, dX, regularization)``; pol_S = cond + mean_n pol_sig_nt
+Per step t, with z_n = [x_nt; pol_mean_nt] and the prior at those N points:
+(mean, sigma) = ``niw_map`` (the dynamics' MAP formula); (pol_K, pol_k, cond) =
+``condition_gaussian(mean, sigma, dX, regularization)``; pol_S = cond + (1/N) sum_n pol_sig_nt
 (the policy noise is state-independent, so its covariance adds to the conditional spread
 of the mean actions).
 
@@ -131,22 +131,22 @@ class PolicyPriorGMM:
         xu = np.concatenate([self.X, U], axis=-1)
         return self.mixture.fit(xu.reshape(-1, xu.shape[-1]))
 
-    def fit(self, X: np.ndarray, pol_mu: np.ndarray, pol_sig: np.ndarray) -> PolicyLinearization:
-        """Linearise the policy at samples X [N, T, dX] with mean actions pol_mu [N, T, dU] and
+    def fit(self, X: np.ndarray, pol_mean: np.ndarray, pol_sig: np.ndarray) -> PolicyLinearization:
+        """Linearise the policy at samples X [N, T, dX] with mean actions pol_mean [N, T, dU] and
         covariances pol_sig [N, T, dU, dU] (or anything broadcasting to [T, dU, dU] after the
         sample mean). Uses the prior when the mixture has been fitted, else ridge least squares.
         """
-        X, pol_mu = np.asarray(X, dtype=float), np.asarray(pol_mu, dtype=float)
+        X, pol_mean = np.asarray(X, dtype=float), np.asarray(pol_mean, dtype=float)
         pol_sig = np.asarray(pol_sig, dtype=float)
-        if X.ndim != 3 or pol_mu.shape[:2] != X.shape[:2]:
-            raise ValueError(f"X {X.shape} and pol_mu {pol_mu.shape} must be [N, T, d]")
+        if X.ndim != 3 or pol_mean.shape[:2] != X.shape[:2]:
+            raise ValueError(f"X {X.shape} and pol_mean {pol_mean.shape} must be [N, T, d]")
         N, T, dX = X.shape
-        dU = pol_mu.shape[-1]
-        z = np.swapaxes(np.concatenate([X, pol_mu], axis=-1), 0, 1)  # [T, N, dX + dU]
+        dU = pol_mean.shape[-1]
+        z = np.swapaxes(np.concatenate([X, pol_mean], axis=-1), 0, 1)  # [T, N, dX + dU]
         with blas_single_thread(self.config.gmm.single_thread_blas):
             niw = self.mixture.evaluate(z) if self.mixture.fitted else None
-            mu, sigma = niw_map(z, niw, self.config.mean)
-            pol_K, pol_k, cond = condition_gaussian(mu, sigma, dX, self.config.regularization)
+            mean, sigma = niw_map(z, niw, self.config.mean)
+            pol_K, pol_k, cond = condition_gaussian(mean, sigma, dX, self.config.regularization)
         sig = pol_sig.mean(axis=0) if pol_sig.ndim == 4 else pol_sig
         pol_S = cond + np.broadcast_to(sig, (T, dU, dU))
         return PolicyLinearization(pol_K=pol_K, pol_k=pol_k, pol_S=pol_S)

@@ -160,7 +160,7 @@ def test_map_matches_closed_form_niw_posterior():
     for _ in range(30):  # the mode is a local maximum of the exact log posterior
         dm = 1e-3 * rng.standard_normal(D)
         dS = 1e-3 * rng.standard_normal((D, D))
-        assert log_post(got_mu + dm, got_sigma + dS + dS.T) < best
+        assert log_post(got_mean + dm, got_sigma + dS + dS.T) < best
 
 
 def test_niw_map_batched_and_zero_prior():

@@ -22,18 +22,11 @@ PACKAGE = ROOT / "gps_idg"
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80  # end_lineno - lineno of a def, its docstring included
 
-LONG_MODULES = {
-    # Still over MAX_MODULE_LINES; each is one concept whose split is a later step of issue 15.
-    "maths/kernels.py",     # the numba kernels of the LQR and game backward passes
-    "maths/lqr.py",         # TV-LQR backward / forward passes, KL between LG distributions
-}
+LONG_MODULES: set[str] = set()
+"""Modules allowed over MAX_MODULE_LINES (none: every module is within the limit)."""
 
-LONG_FUNCTIONS = {
-    # Still over MAX_FUNCTION_LINES (module path under gps_idg/, qualified name).
-    ("maths/idg.py", "game_backward"),
-    ("maths/kernels.py", "_game_lanes"),
-    ("maths/lqr.py", "lqr_backward"),
-}
+LONG_FUNCTIONS: set[tuple[str, str]] = set()
+"""Functions allowed over MAX_FUNCTION_LINES, as (module path under gps_idg/, qualified name): none."""
 
 HEAVY = ("torch", "sklearn", "numba")
 

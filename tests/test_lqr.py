@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
+from gps_idg.maths import reference
+from gps_idg.maths.backward import BACKENDS
 from gps_idg.maths.lqr import (
     LinearGaussianGains,
     forward_gaussian,
@@ -25,23 +27,6 @@ def random_lq(rng, lead, T, dX, dU, scale=0.4):
     return Fm, fv, Cm, cv
 
 
-def reference_lqr(Fm, fv, Cm, cv):
-    """Slow, readable per-step LQR on one problem (no batch axes)."""
-    T, dX, dXU = Fm.shape
-    Vxx, Vx = np.zeros((dX, dX)), np.zeros(dX)
-    K, k = np.zeros((T, dXU - dX, dX)), np.zeros((T, dXU - dX))
-    for t in reversed(range(T)):
-        Q = Cm[t] + Fm[t].T @ Vxx @ Fm[t]
-        q = cv[t] + Fm[t].T @ (Vx + Vxx @ fv[t])
-        Quu, Qux, Qu = Q[dX:, dX:], Q[dX:, :dX], q[dX:]
-        K[t] = -np.linalg.solve(Quu, Qux)
-        k[t] = -np.linalg.solve(Quu, Qu)
-        Vxx = Q[:dX, :dX] - Qux.T @ np.linalg.solve(Quu, Qux)
-        Vxx = 0.5 * (Vxx + Vxx.T)
-        Vx = q[:dX] - Qux.T @ np.linalg.solve(Quu, Qu)
-    return K, k, Vxx, Vx
-
-
 def rollout_cost(Fm, fv, Cm, cv, K, k, x0):
     x, J = x0, 0.0
     for t in range(Fm.shape[0]):
@@ -51,7 +36,8 @@ def rollout_cost(Fm, fv, Cm, cv, K, k, x0):
     return J
 
 
-def test_long_horizon_matches_dare():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_long_horizon_matches_dare(backend):
     rng = np.random.default_rng(0)
     dX, dU, T = 4, 2, 400
     A = rng.normal(size=(dX, dX)) * 0.5
@@ -60,7 +46,8 @@ def test_long_horizon_matches_dare():
     R = np.diag(rng.uniform(0.1, 1.0, dU))
     Fm = np.broadcast_to(np.c_[A, B], (T, dX, dX + dU))
     Cm = np.broadcast_to(sl.block_diag(Q, R), (T, dX + dU, dX + dU))
-    res = lqr_backward(Fm, np.zeros((T, dX)), Cm, np.zeros((T, dX + dU)), Vxx_final=Q)
+    res = lqr_backward(Fm, np.zeros((T, dX)), Cm, np.zeros((T, dX + dU)), Vxx_final=Q,
+                       backend=backend)
     P = sl.solve_discrete_are(A, B, Q, R)
     Kd = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     assert res.pd_ok
@@ -112,11 +99,10 @@ def test_matches_reference_and_value_is_cost_to_go():
     rng = np.random.default_rng(1)
     Fm, fv, Cm, cv = random_lq(rng, (), 20, 5, 3)
     res = lqr_backward(Fm, fv, Cm, cv)
-    K, k, Vxx, Vx = reference_lqr(Fm, fv, Cm, cv)
-    np.testing.assert_allclose(res.K, K, atol=1e-10)
-    np.testing.assert_allclose(res.k, k, atol=1e-10)
-    np.testing.assert_allclose(res.Vxx[0], Vxx, atol=1e-10)
-    np.testing.assert_allclose(res.Vx[0], Vx, atol=1e-10)
+    ref = reference.backward_pass(Fm, fv, Cm, cv, 3)  # the LQR: the game with dV = 0
+    assert ref.solved.all() and ref.K.shape == res.K.shape
+    for name in ("K", "k", "Vxx", "Vx"):
+        np.testing.assert_allclose(getattr(res, name), getattr(ref, name), atol=1e-10)
     x0 = rng.normal(size=5)
     J = rollout_cost(Fm, fv, Cm, cv, res.K, res.k, x0)
     value = 0.5 * x0 @ res.Vxx[0] @ x0 + x0 @ res.Vx[0] + res.Vc[0]
@@ -135,7 +121,7 @@ def test_batched_matches_single():
     for i in range(3):
         for j in range(2):
             one = lqr_backward(Fm[i, j], fv[i, j], Cm[i, j], cv[i, j], reg=0.3)
-            for name in ("K", "k", "Vxx", "Vx", "Vc", "Qtt", "Qt", "dV", "pol_covar"):
+            for name in ("K", "k", "Vxx", "Vx", "Vc", "Qtt", "Qt", "dJ", "pol_covar"):
                 np.testing.assert_allclose(getattr(res, name)[i, j], getattr(one, name), atol=1e-12)
 
 
@@ -176,13 +162,13 @@ def test_forward_gaussian_matches_monte_carlo():
     W = rng.normal(size=(T, dX, dX)) * 0.1
     dyn_covar = W @ np.swapaxes(W, -1, -2) + 0.01 * np.eye(dX)
     x0mu, x0sigma = rng.normal(size=dX), 0.2 * np.eye(dX)
-    mu, sigma = forward_gaussian(K, k, S, Fm, fv, dyn_covar, x0mu, x0sigma)
+    xu_mean, xu_cov = forward_gaussian(K, k, S, Fm, fv, dyn_covar, x0mu, x0sigma)
     x = rng.multivariate_normal(x0mu, x0sigma, size=N)
     for t in range(T):
         u = x @ K[t].T + k[t] + rng.multivariate_normal(np.zeros(dU), S[t], size=N)
         xu = np.c_[x, u]
-        np.testing.assert_allclose(xu.mean(0), mu[t], atol=0.03)
-        np.testing.assert_allclose(np.cov(xu.T), sigma[t], atol=0.05 * np.abs(sigma[t]).max())
+        np.testing.assert_allclose(xu.mean(0), xu_mean[t], atol=0.03)
+        np.testing.assert_allclose(np.cov(xu.T), xu_cov[t], atol=0.05 * np.abs(xu_cov[t]).max())
         x = xu @ Fm[t].T + fv[t] + rng.multivariate_normal(np.zeros(dX), dyn_covar[t], size=N)
 
 
@@ -191,20 +177,20 @@ def test_traj_kl_matches_closed_form_and_is_zero_for_equal():
     T, dX, dU = 8, 4, 2
     Fm, fv, _, _ = random_lq(rng, (), T, dX, dU, scale=0.3)
     new, prev = random_controller(rng, T, dU, dX), random_controller(rng, T, dU, dX)
-    mu, sigma = forward_gaussian(*new, Fm, fv, np.broadcast_to(0.01 * np.eye(dX), (T, dX, dX)),
+    xu_mean, xu_cov = forward_gaussian(*new, Fm, fv, np.broadcast_to(0.01 * np.eye(dX), (T, dX, dX)),
                                  np.zeros(dX), 0.1 * np.eye(dX))
-    kl = traj_kl(new, prev, mu, sigma, clip=False)
-    ref = traj_kl_closed_form(new, prev, mu[:, :dX], sigma[:, :dX, :dX])
+    kl = traj_kl(new, prev, xu_mean, xu_cov, clip=False)
+    ref = traj_kl_closed_form(new, prev, xu_mean[:, :dX], xu_cov[:, :dX, :dX])
     np.testing.assert_allclose(kl, ref, rtol=1e-10)
     assert (kl > 0).all()
     # Given by precision instead of covariance: same numbers.
     by_prec = LinearGaussianGains(new[0], new[1], inv_pol_covar=np.linalg.inv(new[2]))
-    np.testing.assert_allclose(traj_kl(by_prec, prev, mu, sigma), kl, rtol=1e-10)
-    np.testing.assert_allclose(traj_kl(new, new, mu, sigma, clip=False), 0.0, atol=1e-10)
+    np.testing.assert_allclose(traj_kl(by_prec, prev, xu_mean, xu_cov), kl, rtol=1e-10)
+    np.testing.assert_allclose(traj_kl(new, new, xu_mean, xu_cov, clip=False), 0.0, atol=1e-10)
     # Batched over a leading axis.
     stack = tuple(np.stack([a, b]) for a, b in zip(new, prev))
-    kl_b = traj_kl(stack, (prev[0][None], prev[1][None], prev[2][None]), np.stack([mu, mu]),
-                   np.stack([sigma, sigma]))
+    kl_b = traj_kl(stack, (prev[0][None], prev[1][None], prev[2][None]), np.stack([xu_mean, xu_mean]),
+                   np.stack([xu_cov, xu_cov]))
     np.testing.assert_allclose(kl_b[0], kl, rtol=1e-10)
     np.testing.assert_allclose(kl_b[1], 0.0, atol=1e-10)
 
@@ -214,10 +200,10 @@ def test_lqr_result_feeds_traj_kl():
     Fm, fv, Cm, cv = random_lq(rng, (), 10, 3, 2)
     res = lqr_backward(Fm, fv, Cm, cv)
     dyn_covar = np.broadcast_to(1e-3 * np.eye(3), (10, 3, 3))
-    mu, sigma = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv, dyn_covar, np.zeros(3),
+    xu_mean, xu_cov = forward_gaussian(res.K, res.k, res.pol_covar, Fm, fv, dyn_covar, np.zeros(3),
                                  np.eye(3))
     prev = (res.K, res.k + 0.1, res.pol_covar)
-    kl = traj_kl(res, prev, mu, sigma)
+    kl = traj_kl(res, prev, xu_mean, xu_cov)
     P = res.Quu
     np.testing.assert_allclose(kl, 0.5 * 0.01 * P.sum(axis=(-1, -2)), rtol=1e-10)
 

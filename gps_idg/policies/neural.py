@@ -207,7 +207,7 @@ class GaussianMLPPolicy(nn.Module):
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean action mean(x) [..., dU] of raw (unnormalised) states x [..., dX] (float32)."""
+        """Mean action [..., dU] of raw (unnormalised) states x [..., dX] (float32)."""
         return self.net((x - self.obs_mean) / self.obs_std)
 
     def _mean_numpy(self, x: np.ndarray) -> np.ndarray:

@@ -20,9 +20,10 @@ One family of four kernels, two passes in two layouts, chosen per call by ``use_
   problem at a time on the batch-major arrays, with the two Q products in BLAS (dgemm) from
   dX = ``BLAS_MIN_DX`` on.
 
-In each layout the LQR kernel and the game kernel are built from the same inlined steps (the Q
-expansion, the minimiser's solve, the value update, the masking of failed steps; the LQR is the
-game without a maximiser), so each kernel is one compiled specialisation. Within one layout a
+In each layout the LQR kernel and the game kernel are sequences of the same inlined step
+helpers (the Q expansion, the factorisations with their regulariser, the solves, the value
+update and its symmetrisation, the masking of failed steps; the LQR is the game without a
+maximiser), so each kernel is one compiled specialisation. Within one layout a
 problem's result does not depend on the batch it is solved in (bit for bit); the two layouts
 agree to rounding (about 1e-15 relative).
 

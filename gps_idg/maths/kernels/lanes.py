@@ -4,10 +4,15 @@ Each step's inputs are gathered into lane buffers (F [dX, n, W], ...), and every
 operation of the recursion is a loop over the W lanes, contiguous in memory, which LLVM
 vectorises. A lane's arithmetic does not depend on the lane, the group or W; a lane whose
 factorisation fails gets finite numbers (pivot 1) and is masked on its own. ``lqr_kernel`` and
-``game_kernel`` share their steps (the LQR is the game without a maximiser): the Q expansion
-(``_q_step``), the minimiser's solve (``_solve``) and the value (``_value``); the game adds
-``_factor_players``, ``_eliminate_v`` and ``_maximiser_gains``. The helpers are inlined into
-the kernels and live in this file with them (numba's cache sees changes to this file only).
+``game_kernel`` are sequences of the same step helpers (the LQR is the game without a
+maximiser): the Q expansion (``_gather``, ``_q``), the factorisations (``_chol``, with the
+regulariser as its shift, ``_inv``), the solves (``_forward``, ``_backward``), the value update
+(``_value_init``, ``_value_add``, ``_mirror``, or ``_policy_value``) and the masking of failed
+lanes (``_mask``); the game adds the maximiser's elimination (``_u_rows``, ``_v_rhs``). The
+kernels call the steps directly: every helper is inlined (numba ``inline="always"``), and numba
+runs its untyped pipeline again for each layer of inlining, so helpers that only group other
+helpers cost compile time (about a quarter more, measured). The helpers live in this file with
+the kernels: numba's on-disk cache sees changes to the kernel's own file only.
 """
 
 from __future__ import annotations
@@ -310,87 +315,11 @@ def _identity(ok, L, Li):
 
 
 @njit(**_INLINE)
-def _step_buffers(dX, n, W):
-    """Work arrays of ``_q_step``: the lanes' problems bs, lane buffers F, f, C, c, scratch P,
-    Vf and the augmented Q."""
-    return (np.empty(W, dtype=np.int64), np.empty((dX, n, W)), np.empty((dX, W)),
-            np.empty((n, n, W)), np.empty((n, W)), np.empty((dX, n, W)), np.empty((dX, W)),
-            np.zeros((n + 1, n + 1, W)))
-
-
-@njit(**_INLINE)
-def _q_step(Fm, fv, Cm, cv, g, t, buffers, V, v):
-    """The augmented Q of step t of group g (lane l: problem min(g W + l, B - 1), spare lanes
-    repeat the last) from the next value V, v (``_gather``, ``_q``)."""
-    bs, F, f, C, c, P, Vf, Q = buffers
-    W = bs.shape[0]
-    for lane in range(W):
-        bs[lane] = min(g * W + lane, Fm.shape[0] - 1)
-    _gather(Fm, fv, Cm, cv, bs, t, F, f, C, c)
-    _q(F, f, C, c, V, v, P, Vf, Q)
-
-
-@njit(**_INLINE)
-def _solve(A, ro, co, cols, shift, L, Li, Y, G, ok, s):
-    """The minimiser's gains on the rows A[ro:ro+m] (m = L.shape[0]), lane by lane: L the lower
-    Cholesky factor of A[ro:ro+m, co:co+m] + shift I (ok and-ed with its success), Li = L^-1,
-    Y = Li A[ro:ro+m, cols] and G = -Li' Y = [K k]. Scratch s [W]."""
-    _chol(A, ro, co, L.shape[0], 1.0, shift, L, ok, s)
-    _inv(L, Li)
-    _forward(Li, A, ro, cols, Y)
-    _backward(Li, Y, G, -1.0)
-
-
-@njit(**_INLINE)
-def _value(regularised, ok, Q, Yv, one_v, Yu, one_u, G, V, v, N):
-    """The value V, v of the gains G under the unregularised Q, lane by lane: regularised, the
-    exact value of G (``_policy_value``); otherwise Q_xx + Yv_x'Yv_x - Yu_x'Yu_x, q_x + Yv_x'yv -
-    Yu_x'yu (Yv the maximiser's rows, none for the LQR, Yu the minimiser's; ``one_*`` their
-    constant column). Lanes with ok False: zero gains, the value of w = 0 (``_mask``)."""
-    if regularised:
-        _mask(ok, Q, G, V, v)
-        _policy_value(Q, V.shape[0], G, V, v, N)
-    else:
-        _value_init(Q, V, v)
-        _value_add(Yv, one_v, 1.0, V, v)
-        _value_add(Yu, one_u, -1.0, V, v)
-        _mirror(V)
-        _mask(ok, Q, G, V, v)
-
-
-@njit(**_INLINE)
-def _factor_players(Q, dX, dU, mu_u, mu_v, oku, okv, ok, ok_v, Lc, Lv, s):
-    """The game's Cholesky factorisations of one step, lane by lane (dV = Lv.shape[0]).
-
-    The saddle flags on the unregularised blocks: oku = Quu > 0, okv = Qvv < 0. Then those of
-    the solve, on the regularised blocks: ok = Quu + mu_u I > 0, ok_v = Qvv - mu_v I < 0, and Lv
-    the lower Cholesky factor of -(Qvv - mu_v I). Scratch Lc, s.
-    """
-    W = ok.shape[0]
-    dV = Lv.shape[0]
-    oku[:] = True
-    okv[:] = True
-    _chol(Q, dX, dX, dU, 1.0, 0.0, Lc, oku, s)
-    _chol(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv, okv, s)
-    for lane in range(W):
-        ok[lane] = oku[lane]
-        ok_v[lane] = okv[lane]
-    if mu_u != 0.0:
-        ok[:] = True
-        _chol(Q, dX, dX, dU, 1.0, mu_u, Lc, ok, s)
-    if mu_v != 0.0:
-        ok_v[:] = True
-        _chol(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv, ok_v, s)
-
-
-@njit(**_INLINE)
-def _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru):
-    """The maximiser eliminated, lane by lane: Lvi = Lv^-1, Yv = Lvi Q_v[x u 1] and the u rows of
-    the v-maximised Q, Ru = Q_u[x u 1] + Yv_u'Yv [dU, dX+dU+1, W]."""
+def _u_rows(Q, dX, cols_v, Yv, Ru):
+    """The u rows of the v-maximised Q, Ru = Q_u[x u 1] + Yv_u'Yv [dU, dX+dU+1, W], lane by lane
+    (Yv = Lv^-1 Q_v[x u 1], Lv Lv' = -(Qvv - mu_v I))."""
     W = Ru.shape[-1]
-    dU, dV = Ru.shape[0], Lv.shape[0]
-    _inv(Lv, Lvi)
-    _forward(Lvi, Q, dX + dU, cols_v, Yv)
+    dU, dV = Ru.shape[0], Yv.shape[0]
     for i in range(dU):
         for jj in range(dX + dU + 1):
             for lane in range(W):
@@ -401,9 +330,8 @@ def _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru):
 
 
 @njit(**_INLINE)
-def _maximiser_gains(Yv, Gu, cols_u, dX, Lvi, Tv, Gv):
-    """The maximiser's gains Gv = [Kv kv] = Lvi' (Yv_u Gu + Yv[x 1]), lane by lane (Gu = [Ku ku];
-    scratch Tv [dV, dX+1, W])."""
+def _v_rhs(Yv, Gu, cols_u, dX, Tv):
+    """Tv = Yv[x 1] + Yv_u Gu [dV, dX+1, W], lane by lane: [Kv kv] = Lv^-T Tv (Gu = [Ku ku])."""
     W = Gu.shape[-1]
     dU, dV = Gu.shape[0], Yv.shape[0]
     for i in range(dV):
@@ -413,7 +341,6 @@ def _maximiser_gains(Yv, Gu, cols_u, dX, Lvi, Tv, Gv):
             for p in range(dU):
                 for lane in range(W):
                     Tv[i, j, lane] += Yv[i, dX + p, lane] * Gu[p, j, lane]
-    _backward(Lvi, Tv, Gv, 1.0)
 
 
 @njit(**_JIT)
@@ -421,30 +348,49 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, V, v, G, L, Li, ok):
     """TV-LQR backward pass of the lane groups (``lqr.lqr_backward``'s recursion).
 
     In: the batch-major problems Fm [B, T, dX, n], fv [B, T, dX], Cm [B, T, n, n], cv [B, T, n]
-    (group g, lane l is problem min(g W + l, B - 1)), reg, and the terminal value in V[:, T]
-    [g, dX, dX, W], v[:, T] [g, dX, W]. Out: V, v at t < T, G [g, T, dU, dX+1, W] = [K k],
-    L [g, T, dU, dU, W] (lower Cholesky factor of Q_uu + reg I), Li (its inverse), ok [g, T, W]
-    (Q_uu + reg I PD). The game's steps without a maximiser (dV = 0): [K k] = -L^-T L^-1
-    [Q_ux Q_u], the value as in ``_value``. Where not PD: zero gains, L = Li = I, the value of
-    u = 0.
+    (group g, lane l is problem min(g W + l, B - 1); each step is gathered into lane buffers),
+    reg, and the terminal value in V[:, T] [g, dX, dX, W], v[:, T] [g, dX, W]. Out: V, v at t < T,
+    G [g, T, dU, dX+1, W] = [K k], L [g, T, dU, dU, W] (lower Cholesky factor of Q_uu + reg I),
+    Li (its inverse), ok [g, T, W] (Q_uu + reg I PD). With Y = L^-1 [Q_ux Q_u]: [K k] = -L^-T Y;
+    the value is Q_xx - Y_x'Y_x, q_x - Y_x'y when reg = 0, otherwise the exact value of the gains
+    under the unregularised Q. Where Q_uu + reg I is not PD: zero gains, L = Li = I, and the
+    value of u = 0. The steps are those of ``game_kernel`` without a maximiser (dV = 0).
     """
-    _, T, dX, n = Fm.shape
+    B, T, dX, n = Fm.shape
     groups, W = V.shape[0], V.shape[-1]
+    F = np.empty((dX, n, W))
+    f = np.empty((dX, W))
+    C = np.empty((n, n, W))
+    c = np.empty((n, W))
+    bs = np.empty(W, dtype=np.int64)
     dU = n - dX
-    buffers = _step_buffers(dX, n, W)
-    Q = buffers[-1]
+    P = np.empty((dX, n, W))
+    Vf = np.empty((dX, W))
+    Q = np.zeros((n + 1, n + 1, W))
     Y = np.empty((dU, dX + 1, W))
-    no_v = np.empty((0, dX + 1, W))  # the maximiser's rows of the value: none
     N = np.empty((dU, dX + 1, W))
     s = np.empty(W)
     cols = _columns(dX, n)  # x and constant columns of the augmented Q
     for g in range(groups):
+        for lane in range(W):
+            bs[lane] = min(g * W + lane, B - 1)
         for t in range(T - 1, -1, -1):
-            _q_step(Fm, fv, Cm, cv, g, t, buffers, V[g, t + 1], v[g, t + 1])
-            okt = ok[g, t]
+            Gt, Vt, vt, okt = G[g, t], V[g, t], v[g, t], ok[g, t]
+            _gather(Fm, fv, Cm, cv, bs, t, F, f, C, c)
+            _q(F, f, C, c, V[g, t + 1], v[g, t + 1], P, Vf, Q)
             okt[:] = True
-            _solve(Q, dX, dX, cols, reg, L[g, t], Li[g, t], Y, G[g, t], okt, s)
-            _value(reg != 0.0, okt, Q, no_v, dX, Y, dX, G[g, t], V[g, t], v[g, t], N)
+            _chol(Q, dX, dX, dU, 1.0, reg, L[g, t], okt, s)
+            _inv(L[g, t], Li[g, t])
+            _forward(Li[g, t], Q, dX, cols, Y)
+            _backward(Li[g, t], Y, Gt, -1.0)
+            if reg == 0.0:
+                _value_init(Q, Vt, vt)
+                _value_add(Y, dX, -1.0, Vt, vt)
+                _mirror(Vt)
+                _mask(okt, Q, Gt, Vt, vt)
+            else:
+                _mask(okt, Q, Gt, Vt, vt)
+                _policy_value(Q, dX, Gt, Vt, vt, N)
             _identity(okt, L[g, t], Li[g, t])
 
 
@@ -455,15 +401,22 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, solved):
     z = [x; u; v], dU minimiser and dV = n - dX - dU maximiser inputs. In: as ``lqr_kernel``
     plus mu_u, mu_v. Out: V, v at t < T, G [g, T, dU+dV, dX+1, W] = [[Ku ku]; [Kv kv]], the
     saddle flags of the unregularised Q, oku [g, T, W] (Quu > 0) and okv (Qvv < 0), and solved
-    [g, T, W] (Quu + mu_u I > 0, Qvv - mu_v I < 0, S_u + mu_u I > 0). By elimination
-    (``_eliminate_v``, then ``_solve`` on the v-maximised u rows, ``_maximiser_gains``); the
-    value as in ``_value``. Where not solved: zero gains, the value of w = 0.
+    [g, T, W] (Quu + mu_u I > 0, Qvv - mu_v I < 0, S_u + mu_u I > 0). By elimination: the
+    maximiser's factor Lv, Yv = Lv^-1 Q_v[x u 1], the v-maximised u rows Ru (``_u_rows``), the
+    minimiser's solve on them as in ``lqr_kernel``, [Kv kv] = Lv^-T Tv (``_v_rhs``); the value
+    Q_xx + Yv_x'Yv_x - Yu_x'Yu_x unregularised, else that of the gains; unsolved: w = 0.
     """
-    _, T, dX, n = Fm.shape
+    B, T, dX, n = Fm.shape
     groups, W = V.shape[0], V.shape[-1]
+    F = np.empty((dX, n, W))
+    f = np.empty((dX, W))
+    C = np.empty((n, n, W))
+    c = np.empty((n, W))
+    bs = np.empty(W, dtype=np.int64)
     dV = n - dX - dU
-    buffers = _step_buffers(dX, n, W)
-    Q = buffers[-1]
+    P = np.empty((dX, n, W))
+    Vf = np.empty((dX, W))
+    Q = np.zeros((n + 1, n + 1, W))
     Lc = np.empty((dU, dU, W))
     Lv = np.empty((dV, dV, W))
     Lvi = np.empty((dV, dV, W))
@@ -479,17 +432,45 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, V, v, G, oku, okv, solved):
     s = np.empty(W)
     cols_v = _columns(dX + dU, n)  # x, u and constant columns of Q
     cols_u = _columns(dX, dX + dU)  # x and constant columns of Ru and Yv
-    regularised = mu_u != 0.0 or mu_v != 0.0
     for g in range(groups):
+        for lane in range(W):
+            bs[lane] = min(g * W + lane, B - 1)
         for t in range(T - 1, -1, -1):
-            Gt = G[g, t]
-            _q_step(Fm, fv, Cm, cv, g, t, buffers, V[g, t + 1], v[g, t + 1])
-            _factor_players(Q, dX, dU, mu_u, mu_v, oku[g, t], okv[g, t], ok, ok_v, Lc, Lv, s)
-            _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru)
+            Gt, Vt, vt = G[g, t], V[g, t], v[g, t]
+            _gather(Fm, fv, Cm, cv, bs, t, F, f, C, c)
+            _q(F, f, C, c, V[g, t + 1], v[g, t + 1], P, Vf, Q)
+            oku[g, t, :] = True  # the saddle flags, on the unregularised blocks
+            okv[g, t, :] = True
+            _chol(Q, dX, dX, dU, 1.0, 0.0, Lc, oku[g, t], s)
+            _chol(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv, okv[g, t], s)
+            for lane in range(W):  # the solve, on the regularised ones (Lv: -(Qvv - mu_v I))
+                ok[lane] = oku[g, t, lane]
+                ok_v[lane] = okv[g, t, lane]
+            if mu_u != 0.0:
+                ok[:] = True
+                _chol(Q, dX, dX, dU, 1.0, mu_u, Lc, ok, s)
+            if mu_v != 0.0:
+                ok_v[:] = True
+                _chol(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv, ok_v, s)
+            _inv(Lv, Lvi)
+            _forward(Lvi, Q, dX + dU, cols_v, Yv)
+            _u_rows(Q, dX, cols_v, Yv, Ru)
             for lane in range(W):
                 ok[lane] = ok[lane] and ok_v[lane]
-            _solve(Ru, 0, dX, cols_u, mu_u, Lu, Lui, Yu, Gt[:dU], ok, s)
+            _chol(Ru, 0, dX, dU, 1.0, mu_u, Lu, ok, s)
             for lane in range(W):
                 solved[g, t, lane] = ok[lane]
-            _maximiser_gains(Yv, Gt[:dU], cols_u, dX, Lvi, Tv, Gt[dU:])
-            _value(regularised, ok, Q, Yv, dX + dU, Yu, dX, Gt, V[g, t], v[g, t], N)
+            _inv(Lu, Lui)
+            _forward(Lui, Ru, 0, cols_u, Yu)
+            _backward(Lui, Yu, Gt[:dU], -1.0)
+            _v_rhs(Yv, Gt[:dU], cols_u, dX, Tv)
+            _backward(Lvi, Tv, Gt[dU:], 1.0)
+            if mu_u != 0.0 or mu_v != 0.0:
+                _mask(ok, Q, Gt, Vt, vt)
+                _policy_value(Q, dX, Gt, Vt, vt, N)
+            else:
+                _value_init(Q, Vt, vt)
+                _value_add(Yv, dX + dU, 1.0, Vt, vt)
+                _value_add(Yu, dX, -1.0, Vt, vt)
+                _mirror(Vt)
+                _mask(ok, Q, Gt, Vt, vt)

@@ -3,10 +3,10 @@
 For single problems, small batches and large states (``gps_idg.maths.kernels.use_lanes``): the
 recursion runs on local work arrays, read straight from the inputs and written out once per
 step, with the two Q products in BLAS (dgemm) from dX = ``BLAS_MIN_DX`` on, where BLAS beats the
-loops. ``lqr_kernel`` and ``game_kernel`` share their steps as in ``lanes`` (the same names, one
-problem instead of W lanes; a failing factorisation returns False and the step gets zero gains
-and the value of w = 0). The helpers are inlined into the kernels and live in this file with
-them (numba's cache sees changes to this file only).
+loops. ``lqr_kernel`` and ``game_kernel`` are the sequences of ``lanes`` over the same step
+helpers (the same names, one problem instead of W lanes): a failing factorisation returns False,
+and the step then gets zero gains and the value of w = 0 (``_zero_policy``). The helpers are
+inlined into the kernels and live in this file with them (see ``lanes``).
 """
 
 from __future__ import annotations
@@ -268,52 +268,9 @@ def _store(V, v, G, b, t, Vout, vout, Gout):
 
 
 @njit(**_INLINE)
-def _solve(A, ro, co, cols, shift, L, Li, Y, G):
-    """The minimiser's gains on the rows A[ro:ro+m] (m = L.shape[0]): False where
-    A[ro:ro+m, co:co+m] + shift I is not PD; else L its lower Cholesky factor, Li = L^-1,
-    Y = Li A[ro:ro+m, cols] and G = -Li' Y = [K k]."""
-    if not _chol(A, ro, co, L.shape[0], 1.0, shift, L):
-        return False
-    _inv(L, Li)
-    _forward(Li, A, ro, cols, Y)
-    _backward(Li, Y, G, -1.0)
-    return True
-
-
-@njit(**_INLINE)
-def _value(regularised, Q, Yv, one_v, Yu, one_u, G, V, v, N):
-    """``lanes._value`` for one solved step: regularised, the exact value of G
-    (``_policy_value``); otherwise Q_xx + Yv_x'Yv_x - Yu_x'Yu_x, q_x + Yv_x'yv - Yu_x'yu."""
-    if regularised:
-        _policy_value(Q, V.shape[0], G, V, v, N)
-    else:
-        _value_init(Q, V, v)
-        _value_add(Yv, one_v, 1.0, V, v)
-        _value_add(Yu, one_u, -1.0, V, v)
-        _mirror(V)
-
-
-@njit(**_INLINE)
-def _factor_players(Q, dX, dU, mu_u, mu_v, Lc, Lv):
-    """``lanes._factor_players`` for one problem: (Quu > 0, Qvv < 0, both regularised blocks
-    definite), Lv then the factor of -(Qvv - mu_v I)."""
-    dV = Lv.shape[0]
-    u_ok = _chol(Q, dX, dX, dU, 1.0, 0.0, Lc)
-    v_ok = _chol(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv)
-    good_u = u_ok or (mu_u != 0.0 and _chol(Q, dX, dX, dU, 1.0, mu_u, Lc))
-    good_v = v_ok
-    if mu_v != 0.0:
-        good_v = _chol(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv)
-    return u_ok, v_ok, good_u and good_v
-
-
-@njit(**_INLINE)
-def _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru):
-    """``lanes._eliminate_v`` for one problem: Lvi = Lv^-1, Yv = Lvi Q_v[x u 1],
-    Ru = Q_u[x u 1] + Yv_u'Yv."""
-    dU, dV = Ru.shape[0], Lv.shape[0]
-    _inv(Lv, Lvi)
-    _forward(Lvi, Q, dX + dU, cols_v, Yv)
+def _u_rows(Q, dX, cols_v, Yv, Ru):
+    """``lanes._u_rows`` for one problem: Ru = Q_u[x u 1] + Yv_u'Yv."""
+    dU, dV = Ru.shape[0], Yv.shape[0]
     for i in range(dU):
         for jj in range(dX + dU + 1):
             Ru[i, jj] = Q[dX + i, cols_v[jj]]
@@ -324,9 +281,8 @@ def _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru):
 
 
 @njit(**_INLINE)
-def _maximiser_gains(Yv, Gu, cols_u, dX, Lvi, Tv, Gv, G):
-    """``lanes._maximiser_gains`` for one problem, Gv = Lvi' (Yv_u Gu + Yv[x 1]), and the joint
-    gains G = [Gu; Gv]."""
+def _v_rhs(Yv, Gu, cols_u, dX, Tv):
+    """``lanes._v_rhs`` for one problem: Tv = Yv[x 1] + Yv_u Gu."""
     dU, dV = Gu.shape[0], Yv.shape[0]
     for i in range(dV):
         for j in range(dX + 1):
@@ -335,8 +291,13 @@ def _maximiser_gains(Yv, Gu, cols_u, dX, Lvi, Tv, Gv, G):
             w = Yv[i, dX + p]
             for j in range(dX + 1):
                 Tv[i, j] += w * Gu[p, j]
-    _backward(Lvi, Tv, Gv, 1.0)
-    for j in range(dX + 1):
+
+
+@njit(**_INLINE)
+def _join(Gu, Gv, G):
+    """The joint gains G = [Gu; Gv] [dU+dV, dX+1]."""
+    dU, dV = Gu.shape[0], Gv.shape[0]
+    for j in range(G.shape[1]):
         for i in range(dU):
             G[i, j] = Gu[i, j]
         for i in range(dV):
@@ -369,7 +330,6 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     L = np.empty((dU, dU))
     Li = np.empty((dU, dU))
     Y = np.empty((dU, dX + 1))
-    no_v = np.empty((0, dX + 1))  # the maximiser's rows of the value: none
     G = np.empty((dU, dX + 1))
     N = np.empty((dU, dX + 1))
     cols = _columns(dX, n)  # x and constant columns of the augmented Q
@@ -377,10 +337,18 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
             _q_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
-            okt = _solve(Q, dX, dX, cols, reg, L, Li, Y, G)
+            okt = _chol(Q, dX, dX, dU, 1.0, reg, L)
             ok[b, t] = okt
             if okt:
-                _value(reg != 0.0, Q, no_v, dX, Y, dX, G, V, v, N)
+                _inv(L, Li)
+                _forward(Li, Q, dX, cols, Y)
+                _backward(Li, Y, G, -1.0)
+                if reg == 0.0:
+                    _value_init(Q, V, v)
+                    _value_add(Y, dX, -1.0, V, v)
+                    _mirror(V)
+                else:
+                    _policy_value(Q, dX, G, V, v, N)
             else:
                 _zero_policy(Q, G, V, v)
             _store_factor(okt, L, Li, b, t, Lout, Liout)
@@ -418,14 +386,37 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solv
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
             _q_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
-            oku[b, t], okv[b, t], good = _factor_players(Q, dX, dU, mu_u, mu_v, Lc, Lv)
+            # The saddle flags on the unregularised blocks; the solve on the regularised ones
+            # (Lv then holds the factor of -(Qvv - mu_v I)).
+            u_ok = _chol(Q, dX, dX, dU, 1.0, 0.0, Lc)
+            v_ok = _chol(Q, dX + dU, dX + dU, dV, -1.0, 0.0, Lv)
+            oku[b, t] = u_ok
+            okv[b, t] = v_ok
+            good_u = u_ok or (mu_u != 0.0 and _chol(Q, dX, dX, dU, 1.0, mu_u, Lc))
+            good_v = v_ok
+            if mu_v != 0.0:
+                good_v = _chol(Q, dX + dU, dX + dU, dV, -1.0, mu_v, Lv)
+            good = good_u and good_v
             if good:
-                _eliminate_v(Q, dX, cols_v, Lv, Lvi, Yv, Ru)
-                good = _solve(Ru, 0, dX, cols_u, mu_u, Lu, Lui, Yu, Gu)
+                _inv(Lv, Lvi)
+                _forward(Lvi, Q, dX + dU, cols_v, Yv)
+                _u_rows(Q, dX, cols_v, Yv, Ru)
+                good = _chol(Ru, 0, dX, dU, 1.0, mu_u, Lu)
             solved[b, t] = good
             if good:
-                _maximiser_gains(Yv, Gu, cols_u, dX, Lvi, Tv, Gv, G)
-                _value(regularised, Q, Yv, dX + dU, Yu, dX, G, V, v, N)
+                _inv(Lu, Lui)
+                _forward(Lui, Ru, 0, cols_u, Yu)
+                _backward(Lui, Yu, Gu, -1.0)
+                _v_rhs(Yv, Gu, cols_u, dX, Tv)
+                _backward(Lvi, Tv, Gv, 1.0)
+                _join(Gu, Gv, G)
+                if regularised:
+                    _policy_value(Q, dX, G, V, v, N)
+                else:
+                    _value_init(Q, V, v)
+                    _value_add(Yv, dX + dU, 1.0, V, v)
+                    _value_add(Yu, dX, -1.0, V, v)
+                    _mirror(V)
             else:
                 _zero_policy(Q, G, V, v)
             _store(V, v, G, b, t, Vout, vout, Gout)

@@ -1,9 +1,9 @@
 """The compiled backward passes (gps_idg.maths.kernels) against the readable reference.
 
 Every case runs through the public ``lqr_backward`` / ``game_backward`` with both backends (the
-compiled kernels and ``gps_idg.maths.reference``), in both kernel layouts (rows: small batches or large states; lanes: batches of small problems),
-including padded lane groups, several groups, failing factorisations in single lanes,
-regularisation, terminal values and batch axes.
+compiled kernels and ``gps_idg.maths.reference``), in both kernel layouts (rows: small batches
+or large states; lanes: batches of small problems), including padded lane groups, several
+groups, failing factorisations in single lanes, regularisation, terminal values and batch axes.
 """
 
 import numpy as np

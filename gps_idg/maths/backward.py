@@ -13,8 +13,8 @@ z = [x; w], w the inputs (w = u for the LQR, [u; v] for the game).
 
 from __future__ import annotations
 
-import dataclasses
 from types import ModuleType
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,9 +28,9 @@ BACKENDS = ("compiled", "reference")
 readable per-step numpy reference they are tested against."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Batch:
-    """A problem's inputs broadcast to their common batch shape ``lead`` and flattened to B."""
+class Batch(NamedTuple):
+    """A problem's inputs broadcast to their common batch shape ``lead`` and flattened to B
+    (a named tuple: built on every pass, so cheap to build)."""
 
     lead: tuple[int, ...]
     """The batch shape (the broadcast leading axes of the inputs)."""
@@ -48,9 +48,10 @@ class Batch:
         """(Fm, fv, Cm, cv), the first arguments of a backend's ``lqr_pass`` / ``game_pass``."""
         return self.Fm, self.fv, self.Cm, self.cv
 
-    def shaped(self, a: np.ndarray) -> np.ndarray:
-        """[B, ...] -> [*lead, ...] (a view where `a` allows it)."""
-        return a.reshape(self.lead + a.shape[1:])
+    def shaped(self, arrays: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        """Each [B, ...] array of `arrays` as [*lead, ...] (a view where it allows)."""
+        lead = self.lead
+        return [a.reshape(lead + a.shape[1:]) for a in arrays]
 
     def terminal(self, Vxx_final, Vx_final) -> tuple[np.ndarray, np.ndarray]:
         """Terminal value Vxx_T [B, dX, dX] (symmetric part of ``Vxx_final``), Vx_T [B, dX];
@@ -65,7 +66,8 @@ class Batch:
         if Vx_final is None:
             Vx_T = np.zeros((B, dX))
         else:
-            Vx_T = np.broadcast_to(np.asarray(Vx_final, dtype=float), self.lead + (dX,)).reshape(B, dX)
+            Vx = np.asarray(Vx_final, dtype=float)
+            Vx_T = np.broadcast_to(Vx, self.lead + (dX,)).reshape(B, dX)
         return Vxx_T, Vx_T
 
 
@@ -83,8 +85,8 @@ def flatten_batch(Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
     def flat(a, tail):
         return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
 
-    return Batch(lead=lead, Fm=flat(Fm, (T, dX, n)), fv=flat(fv, (T, dX)), Cm=flat(Cm, (T, n, n)),
-                 cv=flat(cv, (T, n)))
+    return Batch(lead, flat(Fm, (T, dX, n)), flat(fv, (T, dX)), flat(Cm, (T, n, n)),
+                 flat(cv, (T, n)))
 
 
 def backend_module(backend: str) -> ModuleType:

@@ -235,8 +235,8 @@ def lqr_backward(
     passes = backend_module(backend)
     batch = flatten_batch(Fm, fv, Cm, cv)
     out = passes.lqr_pass(*batch.arrays, float(reg), *batch.terminal(Vxx_final, Vx_final))
-    K, k, Vxx, Vx, L, Lit, pd = (batch.shaped(a) for a in out)
-    Fm, fv, Cm, cv = (batch.shaped(a) for a in batch.arrays)
+    K, k, Vxx, Vx, L, Lit, pd = batch.shaped(out)
+    Fm, fv, Cm, cv = batch.shaped(batch.arrays)
     return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd, reg=float(reg),
                      Fm=Fm, fv=fv, Cm=Cm, cv=cv)
 

@@ -304,16 +304,6 @@ def _join(Gu, Gv, G):
             G[dU + i, j] = Gv[i, j]
 
 
-@njit(**_INLINE)
-def _store_factor(ok, L, Li, b, t, Lout, Liout):
-    """Lout[b, t], Liout[b, t] = L, Li (local), or I where ok is False."""
-    m = L.shape[0]
-    for i in range(m):
-        for j in range(m):
-            Lout[b, t, i, j] = L[i, j] if ok else (1.0 if i == j else 0.0)
-            Liout[b, t, i, j] = Li[i, j] if ok else (1.0 if i == j else 0.0)
-
-
 @njit(**_JIT)
 def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     """``lanes.lqr_kernel`` one problem at a time, on batch-major arrays: Fm [B, T, dX, n], fv,
@@ -351,7 +341,10 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
                     _policy_value(Q, dX, G, V, v, N)
             else:
                 _zero_policy(Q, G, V, v)
-            _store_factor(okt, L, Li, b, t, Lout, Liout)
+            for i in range(dU):
+                for j in range(dU):
+                    Lout[b, t, i, j] = L[i, j] if okt else (1.0 if i == j else 0.0)
+                    Liout[b, t, i, j] = Li[i, j] if okt else (1.0 if i == j else 0.0)
             _store(V, v, G, b, t, Vout, vout, Gout)
 
 

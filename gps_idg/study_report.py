@@ -147,6 +147,19 @@ def _metric_values(rows: list[dict], metric: str) -> tuple[list, list]:
     return values, censoring
 
 
+def _summary(done: list[dict], metric: str) -> dict | None:
+    """The study.json summary of `metric` over the finished runs `done` (None if no run has it)."""
+    from gps_idg import study_stats as st
+
+    kind = METRICS[metric][0]
+    values, censoring = _metric_values(done, metric)
+    if all(v is None for v in values):
+        return None
+    if kind == "plain":
+        return st.summarise(values)
+    return st.summarise_censored(values, censoring, log=kind == "censored_log")
+
+
 def aggregate(records: list[dict], spec: dict) -> dict:
     """study.json: per-experiment summaries and paired comparisons (seeded, deterministic)."""
     from gps_idg import study_stats as st
@@ -157,15 +170,7 @@ def aggregate(records: list[dict], spec: dict) -> dict:
     for name in names:
         rows = by_exp[name]
         done = [r for r in rows if r["status"] == "done"]
-        metrics = {}
-        for metric, (kind, _) in METRICS.items():
-            values, censoring = _metric_values(done, metric)
-            if all(v is None for v in values):
-                continue
-            if kind == "plain":
-                metrics[metric] = st.summarise(values)
-            else:
-                metrics[metric] = st.summarise_censored(values, censoring, log=kind == "censored_log")
+        metrics = {m: summary for m in METRICS if (summary := _summary(done, m)) is not None}
         experiments[name] = {
             "path": next((e["path"] for e in spec["experiments"] if e["name"] == name), ""),
             "seeds": [r["seed"] for r in rows],
@@ -324,14 +329,12 @@ def plot_study(records: list[dict], names: list[str], stats: dict | None = None)
 def gamma_star_medians(records: list[dict], spec: dict) -> dict:
     """The `stats` that `plot_study` reads (each experiment's gamma* summary) without the other
     metrics' bootstrap intervals: what the figure needs when it is drawn beside `aggregate`."""
-    from gps_idg import study_stats as st
-
     experiments = {}
     for name in (e["name"] for e in spec["experiments"]):
         done = [r for r in records if r["experiment"] == name and r["status"] == "done"]
-        values, censoring = _metric_values(done, "gamma_star")
-        if any(v is not None for v in values):
-            experiments[name] = {"metrics": {"gamma_star": st.summarise_censored(values, censoring, log=True)}}
+        summary = _summary(done, "gamma_star")
+        if summary is not None:
+            experiments[name] = {"metrics": {"gamma_star": summary}}
     return {"experiments": experiments}
 
 

@@ -7,6 +7,11 @@ a first run pays (issue target: at most 10 s on a quiet machine), printed in wal
 (children's rusage) for the main job's kind of run (`peg_robust`: LQR kernels) and for robust GPS
 (`peg_robust_idg`: the game kernels as well).
 
+The install commands (README, `.ci/run`) then run `python -m gps_idg.maths.kernels`, which
+compiles all four kernels at once in two processes: the second table times that step on a clean
+cache and then the first run after it, against a warm run; its last column is what the first run
+after such an install still pays to compile (the issue's goal: at most 10 s).
+
     python benchmarks/bench_compile.py [--only peg_robust]
 """
 
@@ -35,10 +40,25 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _env(cache: Path) -> dict:
+    return {**os.environ, "NUMBA_CACHE_DIR": str(cache), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def timed_install_compile(cache: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of `python -m gps_idg.maths.kernels` (the install step) using `cache`."""
+    cpu, tic = _children_cpu(), time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "gps_idg.maths.kernels", "--quiet"], cwd=ROOT,
+                          env=_env(cache), capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - tic, _children_cpu() - cpu
+    if proc.returncode != 0:
+        raise SystemExit(f"kernel compilation failed: {proc.stderr.strip().splitlines()[-1:]}")
+    return wall, cpu
+
+
 def timed_run(experiment: str, cache: Path, out: Path) -> tuple[float, float]:
     """(wall s, CPU s) of one CI-sized `gps_idg.run` in a fresh process using `cache`."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = _env(cache)
     cmd = [sys.executable, "-m", "gps_idg.run", str(ROOT / "experiments" / experiment), "--quiet",
            "--workers", "1", "--logdir", str(out), *sets(SMALL)]
     cpu, tic = _children_cpu(), time.perf_counter()
@@ -56,13 +76,26 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_compile_"))
     try:
         print(f"cores: {os.cpu_count()}   load average before: {os.getloadavg()[0]:.2f}")
+        print("without the install step (each kernel compiles on first use):")
         print("experiment         cold wall / CPU (s)   warm wall / CPU (s)   compile wall / CPU (s)")
+        warm = {}
         for name in args.only:
             cache = work / f"cache_{name}"
             cold = timed_run(name, cache, work / f"{name}_cold")
-            warm = timed_run(name, cache, work / f"{name}_warm")
-            print(f"{name:18s} {cold[0]:8.1f} / {cold[1]:5.1f}      {warm[0]:8.1f} / {warm[1]:5.1f}"
-                  f"       {cold[0] - warm[0]:8.1f} / {cold[1] - warm[1]:5.1f}", flush=True)
+            warm[name] = timed_run(name, cache, work / f"{name}_warm")
+            w = warm[name]
+            print(f"{name:18s} {cold[0]:8.1f} / {cold[1]:5.1f}      {w[0]:8.1f} / {w[1]:5.1f}"
+                  f"       {cold[0] - w[0]:8.1f} / {cold[1] - w[1]:5.1f}", flush=True)
+        cache = work / "cache_installed"
+        install = timed_install_compile(cache)
+        print(f"\ninstall step `python -m gps_idg.maths.kernels` on a clean cache: "
+              f"{install[0]:.1f} s wall / {install[1]:.1f} s CPU (all four kernels)")
+        print("experiment         first run after it wall / CPU (s)   still compiling wall / CPU (s)")
+        for name in args.only:
+            first = timed_run(name, cache, work / f"{name}_installed")
+            w = warm[name]
+            print(f"{name:18s} {first[0]:8.1f} / {first[1]:5.1f}                  "
+                  f"{first[0] - w[0]:8.1f} / {first[1] - w[1]:5.1f}   (goal: <= 10 s)", flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

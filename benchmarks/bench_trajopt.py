@@ -207,7 +207,8 @@ def bench_youbot(gammas: tuple[float, ...]) -> None:
         us0 = np.zeros((env.T, env.dU))
         v0 = initial_disturbance(np.random.default_rng(condition), env.T, env.dV, variance=0.02)
         for schedule in ("tassa", "paper"):
-            cfg = TrajOptConfig(schedule=schedule, tol_rel=1e-4, max_iter=60, keep_history=True)
+            cfg = TrajOptConfig(schedule=schedule, tol_rel=1e-4, max_iter=60, keep_history=True,
+                                mu_init=1.0, c_accept=0.5)  # the paper's rho0 and c
             t0 = time.perf_counter()
             r = ilqg(model, youbot_cost(env.goal), env.x0, us0, config=cfg)
             print(f"  condition {condition} {schedule:5s} iLQG        : {r.iterations:3d} / "

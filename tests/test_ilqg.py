@@ -390,3 +390,23 @@ def test_youbot_reaches_goal(condition):
         assert res.saddle.all(), gamma
         assert first_within(env, res) <= 10
         assert np.abs(res.vs).max() > 1e-3  # the adversary acts
+
+
+def test_default_settings_converge_faster_than_the_papers_and_the_callback_sees_each_iteration():
+    """The solver's defaults (mu_init = 1e-6, crocoddyl's acceptance ratio 0.1) reach the
+    pendulum's optimum in fewer iterations than the seed paper's rho0 = 1, c = 0.5 (which idg keeps
+    as its default), and the callback is called once per iteration with its J."""
+    import inspect
+
+    seen = []
+    fast = ilqg(PENDULUM, pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)),
+                config=TrajOptConfig(tol_rel=1e-6), callback=lambda i, J: seen.append((i, J)))
+    paper = ilqg(PENDULUM, pendulum_cost(), np.zeros(2), np.zeros((T_PEND, 1)),
+                 config=TrajOptConfig(tol_rel=1e-6, mu_init=1.0, c_accept=0.5))
+    assert fast.converged and paper.converged
+    assert fast.cost[-1] == pytest.approx(paper.cost[-1], rel=1e-6)
+    assert fast.iterations < paper.iterations
+    assert [i for i, _ in seen] == list(range(1, fast.iterations + 1))
+    np.testing.assert_allclose([J for _, J in seen], fast.cost[1:])
+    game_default = inspect.signature(idg).parameters["config"].default
+    assert (game_default.schedule, game_default.mu_init, game_default.c_accept) == ("paper", 1.0, 0.5)

@@ -234,3 +234,41 @@ def test_read_only_and_writable_inputs_share_one_compilation(game):
     kernel = kernels.rows.game_kernel if game else kernels.rows.lqr_kernel
     assert len(kernel.signatures) == 1, kernel.signatures
     assert all(t.mutable is False for t in kernel.signatures[0][:4])
+
+
+def test_install_step_caches_the_kernels_every_pass_uses():
+    """`python -m gps_idg.maths.kernels` (the README's install step) leaves all four kernels in
+    numba's disk cache with the signatures the public passes call them with: a fresh process
+    that then runs lqr_backward and game_backward in both layouts (peg-sized rows, youBot-sized
+    lanes) loads every kernel from the cache and compiles none."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "gps_idg.maths.kernels", "--jobs", "2"], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count(" ready in ") == 4, done.stdout
+    probe = """
+import numpy as np
+from gps_idg.maths import kernels
+from gps_idg.maths.idg import game_backward
+from gps_idg.maths.lqr import lqr_backward
+rng = np.random.default_rng(0)
+for B, dX, dU in ((4, 26, 7), (8, 6, 4)):
+    n = dX + 2 * dU
+    A = rng.normal(size=(B, 3, n, n))
+    Cm = A @ np.swapaxes(A, -1, -2) + n * np.eye(n)
+    Cm[..., dX + dU:, dX + dU:] = -100.0 * np.eye(dU)
+    Fm = 0.1 * rng.normal(size=(B, 3, dX, n))
+    cv = rng.normal(size=(B, 3, n))
+    lqr_backward(Fm[..., :dX + dU], np.zeros((B, 3, dX)), Cm[..., :dX + dU, :dX + dU], cv[..., :dX + dU])
+    game_backward(Fm, np.zeros((B, 3, dX)), Cm, cv, dU)
+stats = [k.stats for k in (kernels.rows.lqr_kernel, kernels.rows.game_kernel,
+                           kernels.lanes.lqr_kernel, kernels.lanes.game_kernel)]
+print(all(sum(s.cache_hits.values()) == 1 for s in stats), sum(sum(s.cache_misses.values()) for s in stats))
+"""
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "0"], out.stdout

@@ -233,14 +233,14 @@ def test_config_settings_reach_the_solver_and_the_cost():
     """The stage config is frozen, its solver settings are the solvers', and its cost settings
     give the cost of the module docstring (computed here term by term at one state)."""
     cfg = TrajOptStageConfig(schedule="paper", max_iter=7, tol_rel=1e-3, tol_grad=1e-4, mu_init=0.5,
-                             pose_weights=(2.0, 1.0, 0.5), pose_alpha=1e-3,
+                             c_accept=0.3, pose_weights=(2.0, 1.0, 0.5), pose_alpha=1e-3,
                              control_weights=(1.0, 2.0, 1.0, 0.5), control_scale=0.2,
                              disturbance_weights=(1.0, 1.0, 3.0, 1.0), disturbance_scale=0.4)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.solver = "ilqg"  # type: ignore[misc]
     solver = solver_config(cfg, keep_history=False)
     assert (solver.schedule, solver.max_iter, solver.tol_rel, solver.tol_grad, solver.mu_init,
-            solver.keep_history) == ("paper", 7, 1e-3, 1e-4, 0.5, False)
+            solver.c_accept, solver.keep_history) == ("paper", 7, 1e-3, 1e-4, 0.5, 0.3, False)
     goal = np.array([1.5, -1.5, 0.3])
     x = np.array([[0.2, 0.1, -0.4, 0.5, 0.0, 0.1], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])  # [T+1, dX]
     u, v = np.array([[0.3, -0.7, 1.1, 0.2]]), np.array([[-0.5, 0.4, 0.9, 0.1]])

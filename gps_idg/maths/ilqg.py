@@ -1,5 +1,8 @@
 """Iterative trajectory optimisation on a model with derivatives: iLQG and the minimax iDG.
 
+The model interface (``Model``, ``fd_linearize``, ``rollout``) lives in ``gps_idg.maths.model``
+and is re-exported here.
+
 Notation:
 
 =================  ======================  ==================================================
@@ -56,80 +59,13 @@ import numpy as np
 from gps_idg.maths.costs import TrajectoryCost
 from gps_idg.maths.idg import GameResult, game_backward
 from gps_idg.maths.lqr import LQRResult, lqr_backward
+from gps_idg.maths.model import Model, fd_linearize, rollout
 from gps_idg.errors import require
 
 __all__ = ["Model", "TrajOptConfig", "TrajOptResult", "ilqg", "idg", "rollout", "fd_linearize",
            "initial_disturbance", "lq_expansion"]
 
 _DIVERGED = 1e8  # actions of larger magnitude (or NaN) end a line-search rollout as diverged
-
-StepFn = Callable[[np.ndarray, np.ndarray, np.ndarray | None], np.ndarray]
-LinearizeFn = Callable[
-    [np.ndarray, np.ndarray, np.ndarray | None],
-    tuple[np.ndarray, np.ndarray, np.ndarray | None],
-]
-
-
-@dataclasses.dataclass(frozen=True)
-class Model:
-    """A discrete-time model x' = step(x, u, v) with Jacobians along trajectories."""
-
-    step: StepFn
-    """One step from a single state: (x [dX], u [dU], v [dV] or None) -> x' [dX]; a step the
-    model refuses (a diverged simulation) gives a non-finite x'. What it raises propagates."""
-    linearize: LinearizeFn
-    """(xs [T, dX], us [T, dU], vs [T, dV] or None) -> (dfdx [T, dX, dX], dfdu [T, dX, dU],
-    dfdv [T, dX, dV] or None), the Jacobians of step at each (x_t, u_t, v_t)."""
-
-    @classmethod
-    def from_env(cls, env: Any) -> Model:
-        """Wrap an environment's ``step_state`` and ``linearize`` (docs/architecture.md).
-
-        A step the simulator refuses, where ``step_state`` raises the environment's
-        ``PhysicsError`` (MuJoCo warned: the simulation diverged), gives an all-NaN x' [dX].
-        Uses the full-state Jacobians of the environment's ``Linearization``
-        (``dfdx_full``, ``dfdu_full``, ``dfdv_full``: the physics Jacobians chained with the state
-        map).
-        """
-        refused = env.PhysicsError
-
-        def step(x, u, v):
-            try:
-                return env.step_state(x, u, v)
-            except refused:
-                return np.full(env.dX, np.nan)
-
-        def linearize(xs, us, vs):
-            lin = env.linearize(xs, us, vs)
-            return lin.dfdx_full, lin.dfdu_full, (lin.dfdv_full if vs is not None else None)
-
-        return cls(step=step, linearize=linearize)
-
-
-def fd_linearize(step: StepFn, eps: float = 1e-6) -> LinearizeFn:
-    """Central finite-difference Jacobians of ``step`` (for models without analytic ones)."""
-
-    def jac(f, a):
-        cols = []
-        for i in range(a.size):
-            e = np.zeros_like(a)
-            e[i] = eps
-            cols.append((f(a + e) - f(a - e)) / (2 * eps))
-        return np.stack(cols, axis=-1)
-
-    def linearize(xs, us, vs):
-        T = us.shape[0]
-        dfdx, dfdu, dfdv = [], [], []
-        for t in range(T):
-            x, u = xs[t], us[t]
-            v = None if vs is None else vs[t]
-            dfdx.append(jac(lambda a: step(a, u, v), x))
-            dfdu.append(jac(lambda a: step(x, a, v), u))
-            if vs is not None:
-                dfdv.append(jac(lambda a: step(x, u, a), v))
-        return np.stack(dfdx), np.stack(dfdu), (np.stack(dfdv) if vs is not None else None)
-
-    return linearize
 
 
 def initial_disturbance(
@@ -161,12 +97,14 @@ class TrajOptConfig:
     """Stop when mean_t max_i |k_t,i| / (|u_t,i| + 1) falls below this (with mu < mu_stop)."""
     alphas: tuple[float, ...] = tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
     """Line-search step sizes, tried in order (backtracking)."""
-    c_accept: float = 0.5
-    """Accept a step when actual / expected change of J exceeds this (seed paper: 0.5)."""
+    c_accept: float = 0.1
+    """Accept a step when actual / expected change of J exceeds this (crocoddyl's DDP: 0.1; the
+    seed paper: 0.5, which rejects more of the long steps that reduce J)."""
     schedule: Literal["tassa", "paper"] = "tassa"
     """Regularisation schedule (module docstring)."""
-    mu_init: float = 1.0
-    """Initial regulariser (the paper's rho0 = 1)."""
+    mu_init: float = 1e-6
+    """Initial regulariser (Tassa's mu_min; the seed paper's rho0 = 1 damps the first iterations:
+    on the peg iLQG needed 21 iterations to DDP's 3 from it, docs/idg.md)."""
     mu_min: float = 1e-6
     """Smallest nonzero regulariser."""
     mu_max: float = 1e10
@@ -175,6 +113,7 @@ class TrajOptConfig:
     """The tol_grad stop needs mu below this (Tassa's value); larger mu shrink the feedforward."""
     delta0: float = 2.0
     """Tassa schedule: minimal factor of change of mu."""
+
     paper_increase: float = 1.1
     """Paper schedule: factor on a failed backward pass or line search."""
     paper_decrease: float = 0.09
@@ -242,16 +181,6 @@ class TrajOptResult:
     """(xs, us, vs) after each iteration, index 0 the initial one (``keep_history``)."""
 
 
-def rollout(model: Model, x0: np.ndarray, us: np.ndarray, vs: np.ndarray | None = None) -> np.ndarray:
-    """Open-loop states [T+1, dX] of the model from x0 under us [T, dU] (and vs [T, dV])."""
-    T = us.shape[0]
-    xs = np.empty((T + 1, np.asarray(x0).shape[-1]))
-    xs[0] = x0
-    for t in range(T):
-        xs[t + 1] = model.step(xs[t], us[t], None if vs is None else vs[t])
-    return xs
-
-
 class _Schedule:
     """Regulariser mu with the Tassa or paper update (module docstring)."""
 
@@ -286,9 +215,11 @@ class _Log:
     """Per-iteration records of a run: J (index 0: the initial trajectory), mu, alpha and, with
     ``keep_history``, the trajectories (xs, us, vs)."""
 
-    def __init__(self, J: float, trajectory: tuple, keep_history: bool):
+    def __init__(self, J: float, trajectory: tuple, keep_history: bool,
+                 callback: Callable[[int, float], None] | None = None):
         self.costs, self.mus, self.alphas = [J], [], []
         self.history = [trajectory] if keep_history else None
+        self.callback = callback
 
     def iteration(self, mu: float, alpha: float, J: float, trajectory: tuple) -> None:
         """Record one iteration: its mu, accepted alpha (0: none) and resulting J and trajectory."""
@@ -297,6 +228,8 @@ class _Log:
         self.costs.append(J)
         if self.history is not None:
             self.history.append(trajectory)
+        if self.callback is not None:
+            self.callback(len(self.mus), J)
 
 
 def lq_expansion(model: Model, cost: TrajectoryCost, xs: np.ndarray, us: np.ndarray, vs: np.ndarray | None,
@@ -409,7 +342,8 @@ def _saddle(model: Model, cost: TrajectoryCost, xs: np.ndarray, us: np.ndarray,
 
 
 def _optimise(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs0: np.ndarray | None,
-              game: bool, cfg: TrajOptConfig) -> TrajOptResult:
+              game: bool, cfg: TrajOptConfig, callback: Callable[[int, float], None] | None = None
+              ) -> TrajOptResult:
     """The iteration of ``ilqg`` (``game`` False) and ``idg`` (module docstring)."""
     x0 = np.asarray(x0, dtype=float)
     us = np.array(us0, dtype=float)
@@ -418,7 +352,7 @@ def _optimise(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarra
     J = float(cost.total(xs, us, vs)) if np.isfinite(xs).all() else np.nan
     if not np.isfinite(J):
         raise ValueError("the initial trajectory has a non-finite state (a step the model refused) or cost")
-    sched, log = _Schedule(cfg), _Log(J, (xs, us, vs), cfg.keep_history)
+    sched, log = _Schedule(cfg), _Log(J, (xs, us, vs), cfg.keep_history, callback)
     backward: LQRResult | GameResult | None = None
     expansion, failures = None, 0
     converged, reason = False, "max_iter reached"
@@ -470,7 +404,8 @@ def _optimise(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarra
 
 
 def ilqg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs: np.ndarray | None = None,
-         config: TrajOptConfig = TrajOptConfig()) -> TrajOptResult:
+         config: TrajOptConfig = TrajOptConfig(),
+         callback: Callable[[int, float], None] | None = None) -> TrajOptResult:
     """iLQG (Tassa et al. 2012) from the initial controls us0 [T, dU].
 
     Args:
@@ -478,12 +413,14 @@ def ilqg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs
       x0: initial state [dX]. us0: initial controls [T, dU].
       vs: a fixed disturbance schedule [T, dV] fed to the model (not optimised), or None.
       config: TrajOptConfig.
+      callback: called after every iteration with (iterations so far, J), e.g. for timing.
     """
-    return _optimise(model, cost, x0, us0, vs, False, config)
+    return _optimise(model, cost, x0, us0, vs, False, config, callback)
 
 
 def idg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs0: np.ndarray,
-        config: TrajOptConfig = TrajOptConfig(schedule="paper")) -> TrajOptResult:
+        config: TrajOptConfig = TrajOptConfig(schedule="paper", mu_init=1.0, c_accept=0.5),
+        callback: Callable[[int, float], None] | None = None) -> TrajOptResult:
     """Minimax iterative dynamic game: u minimises and v maximises the cost (module docstring).
 
     Args:
@@ -492,6 +429,7 @@ def idg(model: Model, cost: TrajectoryCost, x0: np.ndarray, us0: np.ndarray, vs0
         (e.g. ``DisturbancePenalty(gamma)``); the v player maximises it.
       x0: initial state [dX]. us0, vs0: initial schedules [T, dU], [T, dV]
         (``initial_disturbance`` gives the paper's).
-      config: TrajOptConfig (default: the paper's schedule).
+      config: TrajOptConfig (default: the paper's schedule, rho0 = 1 and c = 0.5).
+      callback: called after every iteration with (iterations so far, J).
     """
-    return _optimise(model, cost, x0, us0, np.asarray(vs0, dtype=float), True, config)
+    return _optimise(model, cost, x0, us0, np.asarray(vs0, dtype=float), True, config, callback)

@@ -112,7 +112,10 @@ class TrajOptStageConfig:
     tol_grad: float = 1e-5
     """Stop when the mean relative feedforward falls below this."""
     mu_init: float = 1.0
-    """Initial regulariser (the paper's rho0 = 1)."""
+    """Initial regulariser (the paper's rho0 = 1; the solvers' own default is 1e-6)."""
+    c_accept: float = 0.5
+    """Line-search acceptance ratio of both solvers (the paper's 0.5; the solvers' own default
+    is crocoddyl's 0.1)."""
     idg_warm_start: Literal["ilqg", "zero"] = "zero"
     """Initial controls of iDG: zero torques (as iLQG, so the iteration counts compare with the
     paper's), or the goal's iLQG solution."""
@@ -168,6 +171,7 @@ class TrajOptStageConfig:
         require(self.tol_rel >= 0, "tol_rel", f"must be >= 0, got {self.tol_rel}")
         require(self.tol_grad >= 0, "tol_grad", f"must be >= 0, got {self.tol_grad}")
         require(self.mu_init >= 0, "mu_init", f"must be >= 0, got {self.mu_init}")
+        require(0 <= self.c_accept < 1, "c_accept", f"must lie in [0, 1), got {self.c_accept}")
         require(self.init_disturbance_variance >= 0, "init_disturbance_variance",
                 f"must be >= 0, got {self.init_disturbance_variance}")
         require(self.init_disturbance_smooth >= 0, "init_disturbance_smooth",

@@ -52,7 +52,8 @@ def stage_cost(cfg: TrajOptStageConfig, goal_pose: np.ndarray, gamma: float | No
 def solver_config(cfg: TrajOptStageConfig, keep_history: bool = True) -> TrajOptConfig:
     """The solver settings of the stage (both iLQG and iDG)."""
     return TrajOptConfig(max_iter=cfg.max_iter, tol_rel=cfg.tol_rel, tol_grad=cfg.tol_grad,
-                         schedule=cfg.schedule, mu_init=cfg.mu_init, keep_history=keep_history)
+                         schedule=cfg.schedule, mu_init=cfg.mu_init, c_accept=cfg.c_accept,
+                         keep_history=keep_history)
 
 
 

@@ -38,7 +38,8 @@ load it in well under a second. numba's cache sees changes to a kernel's own fil
 layout's kernels and helpers live in one file. The inputs always reach a kernel as read-only
 views (``_readonly``), so a kernel compiles once, whatever its callers pass (numba types
 read-only and writable arrays apart, and both kinds of caller exist).
-``benchmarks/bench_compile.py`` measures what a clean cache costs a CI-sized run: 8.0 s for
+``python -m gps_idg.maths.kernels`` (``__main__.py``, the install step) compiles all four into
+the cache at once. ``benchmarks/bench_compile.py`` measures what a clean cache costs a CI-sized run: 8.0 s for
 peg_robust (the LQR kernel; 15.8 s when read-only and writable inputs compiled it twice),
 16.8 s for peg_robust_idg (the game kernel too).
 """

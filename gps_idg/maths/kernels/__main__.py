@@ -1,0 +1,85 @@
+"""`python -m gps_idg.maths.kernels`: compile every backward-pass kernel into numba's disk cache.
+
+    python -m gps_idg.maths.kernels [--jobs N] [--quiet]
+
+A fresh install compiles each of the four kernels (the LQR and the game pass, in the rows and
+the lanes layout) the first time a run uses it, 8-17 s of a CI-sized run's time. Run once after
+``pip install`` (the README's install commands and ``.ci/run`` do), this compiles all four in
+``--jobs`` processes at once (default: the CPU count, at most 4) and leaves them in the cache
+that every later process loads in well under a second. A kernel already cached is loaded, not
+compiled again, so running it twice costs about a second. numba recompiles a kernel whose source
+file changed, so after editing ``lanes.py`` or ``rows.py`` run it again (or let the first run
+compile). Prints each kernel's time and exits 0; a kernel that fails to compile exits 1 with its
+error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+KERNELS = ("rows.lqr", "rows.game", "lanes.lqr", "lanes.game")
+"""Each kernel as layout.pass."""
+
+
+def _problem(B: int, dX: int = 3, dW: int = 2) -> tuple:
+    """A small well-posed batch: (Fm, fv, Cm, cv, Vxx_T, Vx_T) with identity-like blocks."""
+    n = dX + dW
+    Fm = np.concatenate([np.broadcast_to(np.eye(dX), (B, 1, dX, dX)),
+                         np.full((B, 1, dX, dW), 0.1)], axis=-1)
+    Cm = np.broadcast_to(np.eye(n), (B, 1, n, n)).copy()
+    return Fm, np.zeros((B, 1, dX)), Cm, np.zeros((B, 1, n)), np.zeros((B, dX, dX)), np.zeros((B, dX))
+
+
+def compile_kernel(name: str) -> float:
+    """Compile (or load) one kernel by calling its pass on a small problem of its layout;
+    returns the seconds it took."""
+    from gps_idg.maths import kernels
+
+    layout, which = name.split(".")
+    B = kernels.LANES_MIN_BATCH if layout == "lanes" else 1
+    assert kernels.use_lanes(B, 3) == (layout == "lanes")
+    Fm, fv, Cm, cv, V, v = _problem(B)
+    tic = time.perf_counter()
+    if which == "lqr":
+        kernels.lqr_pass(Fm, fv, Cm, cv, 0.0, V, v)
+    else:
+        Cm[..., 4, 4] = -1.0  # the maximiser's block concave: a saddle
+        kernels.game_pass(Fm, fv, Cm, cv, 1, 0.0, 0.0, V, v)
+    return time.perf_counter() - tic
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m gps_idg.maths.kernels",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=min(len(KERNELS), os.cpu_count() or 1),
+                    help="processes compiling at once (default: the CPU count, at most 4)")
+    ap.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    args = ap.parse_args(argv)
+    if args.jobs < 1:
+        ap.error(f"--jobs must be >= 1, got {args.jobs}")
+    tic = time.perf_counter()
+    failed = 0
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = {name: pool.submit(compile_kernel, name) for name in KERNELS}
+        for name, future in futures.items():
+            try:
+                seconds = future.result()
+            except Exception as err:  # report every kernel, then fail
+                failed += 1
+                print(f"error: kernel {name} failed to compile: {err}", file=sys.stderr)
+                continue
+            if not args.quiet:
+                print(f"kernel {name:10s} ready in {seconds:5.1f} s")
+    if not args.quiet:
+        print(f"all kernels cached in {time.perf_counter() - tic:.1f} s ({args.jobs} processes)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -207,6 +207,24 @@ class PegInsertion(base.GpsTask):
                 'success_closest': closest < CLOSEST_THRESHOLD}
 
 
+def table_contact(xs: np.ndarray, margin: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
+    """Where a trajectory's peg first comes down to the table: (step [...], int, -1 where it never
+    does; lateral offset [...] (m) of the peg bottom from the hole axis at that step, NaN where
+    never). "Down" means the peg bottom within `margin` above the table top or below it (in the
+    hole), so a peg that drops straight in has an offset below the clearance
+    HOLE_SIZE / 2 - PEG_RADIUS (5 mm) and one that lands on the table a larger one.
+
+    Args:
+      xs: states [..., T, dX] (x_0 .. x_T).
+    """
+    bottom = np.asarray(xs)[..., EE_POINTS][..., :3]
+    down = bottom[..., 2] <= TABLE_TOP_Z + margin
+    step = np.where(down.any(axis=-1), down.argmax(axis=-1), -1)
+    at = np.take_along_axis(bottom, np.maximum(step, 0)[..., None, None], axis=-2)[..., 0, :]
+    offset = np.linalg.norm(at[..., :2] - HOLE_CENTRE, axis=-1)
+    return step, np.where(step >= 0, offset, np.nan)
+
+
 class PegInsertionEnvironment(base.GpsEnvironment):
     """GpsEnvironment of the peg task, with the end-effector layout for costs."""
 

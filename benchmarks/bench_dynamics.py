@@ -14,7 +14,10 @@ the peg task (GPS time convention: T = 100 states, 99 transitions per trajectory
 
 Each is timed with BLAS limited to one thread (``blas_single_thread``, the default of
 ``GMMPriorConfig.single_thread_blas`` and ``DynamicsConfig.single_thread_blas``) and with the default thread count, in the same process,
-and reported as medians over ``--repeats`` with the ratio default / single-thread.
+and reported as medians over ``--repeats`` of the wall time and of the process CPU time (all
+threads), with the wall-time ratio default / single-thread: the question is whether extra BLAS
+threads shorten the wall time, and the CPU column shows what they cost (the JSON line holds
+[CPU, wall] pairs).
 
     python benchmarks/bench_dynamics.py [--trajectories 20] [--new 5] [--repeats 3]
 """
@@ -53,13 +56,24 @@ def peg_rollouts(condition: int, n: int, seed: int) -> tuple[np.ndarray, np.ndar
     return s.X[0], s.U[0]
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
+def _now() -> np.ndarray:
+    """(process CPU time, wall time) now (s)."""
+    return np.array([time.process_time(), time.perf_counter()])
+
+
+def _median(times: list) -> tuple[float, float]:
+    """Medians of (CPU, wall) pairs."""
+    return tuple(float(statistics.median(t[i] for t in times)) for i in (0, 1))
+
+
+def timed(fn, repeats: int) -> tuple[tuple[float, float], object]:
+    """((median CPU s, median wall s) of one call of fn, its last output)."""
     times, out = [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = _now()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        times.append(_now() - t0)
+    return _median(times), out
 
 
 def bench(X, U, X_new, U_new, gmm: GMMPriorConfig, repeats: int) -> dict:
@@ -82,13 +96,13 @@ def bench(X, U, X_new, U_new, gmm: GMMPriorConfig, repeats: int) -> dict:
     def warm():
         mix = GaussianMixturePrior(gmm, np.random.default_rng(0))
         mix.fit(pts)
-        t0 = time.perf_counter()
+        t0 = _now()
         d = mix.fit(pts_next)
         warm_iters.append(d.em_iterations)
         assert not d.cold_start
-        return time.perf_counter() - t0
+        return _now() - t0
 
-    res["warm_s"] = statistics.median([warm() for _ in range(repeats)])
+    res["warm_s"] = _median([warm() for _ in range(repeats)])
     res["warm_em_iterations"] = int(statistics.median(warm_iters))
 
     cfg = DynamicsConfig(prior=gmm, single_thread_blas=gmm.single_thread_blas)
@@ -96,10 +110,10 @@ def bench(X, U, X_new, U_new, gmm: GMMPriorConfig, repeats: int) -> dict:
     for _ in range(repeats):
         model = DynamicsModel(cfg, np.random.default_rng(0))
         model.prior.update(X, U)  # buffer full, mixture fitted (previous iterations)
-        t0 = time.perf_counter()
+        t0 = _now()
         model.update(X_new, U_new)
-        upd.append(time.perf_counter() - t0)
-    res["update_s"] = statistics.median(upd)
+        upd.append(_now() - t0)
+    res["update_s"] = _median(upd)
     res["fit_only_s"], _ = timed(lambda: fit_dynamics(X_new, U_new, model.prior, cfg), repeats)
 
     gains = np.random.default_rng(0).standard_normal((U.shape[-1], X.shape[-1]))
@@ -111,11 +125,11 @@ def bench(X, U, X_new, U_new, gmm: GMMPriorConfig, repeats: int) -> dict:
     for _ in range(repeats):
         prior = PolicyPriorGMM(PolicyPriorConfig(gmm=gmm), np.random.default_rng(0))
         prior.update(X, policy_mean)
-        t0 = time.perf_counter()
+        t0 = _now()
         prior.update(X_new, policy_mean)
         prior.fit(X_new, policy_mean(X_new), np.broadcast_to(np.eye(U.shape[-1]), U_new.shape + U.shape[-1:]))
-        pol.append(time.perf_counter() - t0)
-    res["policy_prior_s"] = statistics.median(pol)
+        pol.append(_now() - t0)
+    res["policy_prior_s"] = _median(pol)
     return res
 
 
@@ -140,9 +154,10 @@ def main() -> None:
     print(f"peg transitions: {X.shape[0]} trajectories x {X.shape[1] - 1} steps = {P} points, "
           f"D = {2 * X.shape[2] + U.shape[2]}, K = {args.clusters}; sampling took {t_sample:.2f} s")
     print(f"BLAS threads by default: {threads}")
-    print(f"{'':12s} {'1 thread':>10s} {'default':>10s} {'default/1':>10s}")
+    print(f"{'':14s} {'1 thread wall / CPU (s)':>24s} {'default wall / CPU (s)':>24s} {'wall default/1':>15s}")
     for key in ("cold_s", "warm_s", "update_s", "fit_only_s", "policy_prior_s"):
-        print(f"{key:12s} {single[key]:10.4f} {default[key]:10.4f} {default[key] / single[key]:10.2f}")
+        (c1, w1), (cd, wd) = single[key], default[key]
+        print(f"{key:14s} {w1:11.4f} / {c1:8.4f}    {wd:11.4f} / {cd:8.4f}    {wd / w1:12.2f}")
     print(f"EM iterations: cold {single['cold_em_iterations']}, warm {single['warm_em_iterations']}")
     print(json.dumps({"points": P, "single_thread": single, "default_threads": default}))
 

@@ -10,7 +10,8 @@ time-varying LQ problems (seeded) at three sizes: the peg (dX = 26, dU = 7,
 T = 100), the youBot (dX = 6, dU = 4, T = 150) and the size crocoddyl was first measured at
 (dX = 14, dU = 7, T = 100); the game adds dV = dU disturbance inputs. Each timing is the best over
 ``--repeats`` rounds of the mean over ``--calls`` calls, ours and crocoddyl's interleaved so that
-both see the same machine load, with BLAS limited to one thread. crocoddyl (the optional
+both see the same machine load, with BLAS limited to one thread, in CPU time of the calling
+thread (the goal's figure) and in wall time. crocoddyl (the optional
 ``bench`` extra: ``pip install crocoddyl==3.2.1 pin==4.0.0 libpinocchio==4.0.0``) solves the
 same problem with ActionModelLQR / ShootingProblem / SolverDDP; we time ``backwardPass`` after
 ``calcDiff`` on a feasible candidate, and check its gains against ours.
@@ -103,17 +104,19 @@ def crocoddyl_solver(p: Problem, i: int):
 
 
 def best_time(fns: dict, calls: int, repeats: int) -> dict:
-    """Best over repeats of the mean time per call (seconds) of each fn, interleaved."""
-    best = {k: np.inf for k in fns}
+    """Best over repeats of the mean time per call (seconds) of each fn, interleaved: a dict of
+    (CPU time of this thread, wall time) pairs, each the best of its own kind."""
+    best = {k: [np.inf, np.inf] for k in fns}
     for fn in fns.values():
         fn()  # warm up
     for _ in range(repeats):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            c0, w0 = time.thread_time(), time.perf_counter()
             for _ in range(calls):
                 fn()
-            best[k] = min(best[k], (time.perf_counter() - t0) / calls)
-    return best
+            best[k][0] = min(best[k][0], (time.thread_time() - c0) / calls)
+            best[k][1] = min(best[k][1], (time.perf_counter() - w0) / calls)
+    return {k: tuple(v) for k, v in best.items()}
 
 
 def bench_backward(calls: int, repeats: int) -> None:
@@ -159,23 +162,25 @@ def bench_backward(calls: int, repeats: int) -> None:
             t = best_time(fns, calls, repeats)
         rows.append((name, dX, dU, T, t, agree + "; " + backends if agree else backends))
 
-    print(f"\nbackward passes, ms per problem (a batch of {BATCH} divided by {BATCH}); best of "
-          f"{repeats} x {calls} calls, 1 BLAS thread; compiled backend")
-    head = (f"{'size':9s} {'dX':>3s} {'dU':>3s} {'T':>4s} | {'lqr 1':>7s} {'lqr 32':>7s} | "
-            f"{'game 1':>7s} {'game 32':>7s} | {'croc 1':>7s} | "
-            f"{'lqr32/croc':>10s} {'lqr1/croc':>9s} {'game32/croc':>11s}")
+    print(f"\nbackward passes, ms of CPU time (this thread) per problem (a batch of {BATCH} divided by "
+          f"{BATCH}); best of {repeats} x {calls} calls, 1 BLAS thread; compiled backend. The goal "
+          "(every pass at most 1.0x crocoddyl's single-problem pass) is judged on CPU time.")
+    passes = ("lqr_1", "lqr_32", "game_1", "game_32")
+    head = (f"{'size':9s} {'dX':>3s} {'dU':>3s} {'T':>4s} | " + " ".join(f"{k:>7s}" for k in passes)
+            + f" | {'croc 1':>7s} | " + " ".join(f"{k + '/croc':>12s}" for k in passes)
+            + " | wall-time ratios")
     print(head)
     print("-" * len(head))
     for name, dX, dU, T, t, agree in rows:
-        ms = {k: v * 1e3 for k, v in t.items()}
-        for k in ("lqr_32", "game_32"):
-            ms[k] /= BATCH
-        croc = ms.get("croc_1")
-        ratio = (f"{ms['lqr_32'] / croc:10.2f} {ms['lqr_1'] / croc:9.2f} "
-                 f"{ms['game_32'] / croc:11.2f}" if croc else f"{'-':>10s} {'-':>9s} {'-':>11s}")
+        cpu = {k: v[0] * 1e3 / (BATCH if k.endswith("_32") else 1) for k, v in t.items()}
+        wall = {k: v[1] * 1e3 / (BATCH if k.endswith("_32") else 1) for k, v in t.items()}
+        croc, croc_wall = cpu.get("croc_1"), wall.get("croc_1")
+        ratio = (" ".join(f"{cpu[k] / croc:12.2f}" for k in passes) if croc
+                 else " ".join(f"{'-':>12s}" for k in passes))
+        ratio_wall = (" ".join(f"{wall[k] / croc_wall:.2f}" for k in passes) if croc else "-")
         croc_s = f"{croc:7.3f}" if croc else f"{'-':>7s}"
-        print(f"{name:9s} {dX:3d} {dU:3d} {T:4d} | {ms['lqr_1']:7.3f} {ms['lqr_32']:7.3f} | "
-              f"{ms['game_1']:7.3f} {ms['game_32']:7.3f} | {croc_s} | {ratio}")
+        print(f"{name:9s} {dX:3d} {dU:3d} {T:4d} | " + " ".join(f"{cpu[k]:7.3f}" for k in passes)
+              + f" | {croc_s} | {ratio} | {ratio_wall}")
     for name, *_, agree in rows:
         print(f"  {name}: {agree}")
 

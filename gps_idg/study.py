@@ -1,7 +1,8 @@
 """`python -m gps_idg.study EXPERIMENT_DIR [...] --seeds 0-9`: experiments over seeds, aggregated.
 
     python -m gps_idg.study experiments/peg_robust experiments/peg_robust_idg --seeds 0-9
-        [--set key=value ...] [--out DIR] [--jobs N] [--ray [ADDRESS]] [--resume] [--report] [--quiet]
+        [--set key=value ...] [--out DIR] [--jobs N] [--threads N] [--ray [ADDRESS]] [--resume]
+        [--report] [--quiet]
 
 Every (experiment, seed) is an ordinary run directory, `OUT/<experiment name>/seed<N>/`, made by
 the code path of `python -m gps_idg.run` (`resolve_config`, `prepare_run_dir`, `run_experiment`):
@@ -9,7 +10,8 @@ the same `config.json`, `results.json`, `tb/` and checkpoints, plus `status.json
 running, done or failed, the one-line error, the wall time) and `log.txt` (the run's output).
 The runs go to local worker processes (`--jobs`, default the CPU count) or, with `--ray`, to Ray
 tasks on a local instance (`--ray` alone) or an existing cluster (`--ray ADDRESS`). Each run uses
-one thread, so results do not depend on `--jobs` or the backend, and `workers` defaults to 1
+one thread (`--threads N`: N BLAS / OpenMP / torch threads, the same for every run, kept in the
+spec), so results do not depend on `--jobs` or the backend, and `workers` defaults to 1
 (parallelism is across runs; `--set workers=N` parallelises each run's gamma sweep as well).
 
 The study directory `OUT` (default `studies/<name>+<name>...`) then holds:
@@ -62,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="override a config field of every experiment (repeatable)")
     parser.add_argument("--out", default=None, help="study directory (default: studies/<name>+<name>...)")
     parser.add_argument("--jobs", type=int, default=None, help="runs at once (default: the CPU count)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="BLAS / torch threads of each run (default 1; a resumed study keeps its own)")
     parser.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                         help="run each run as a Ray task: a local instance, or the cluster at ADDRESS")
     parser.add_argument("--resume", action="store_true",
@@ -107,6 +111,8 @@ class Plan:
     """RunTask of every run still to run (with its config; fresh run directories not yet made)."""
     total: int
     """Number of runs in the study."""
+    threads: int = 1
+    """BLAS / torch threads of every run (`--threads`)."""
 
 
 def _default_out(names: list[str]) -> Path:
@@ -161,6 +167,9 @@ def make_plan(args: argparse.Namespace) -> Plan:
             raise ConfigError("--report", f"{out} holds no study")
         return Plan(out, [], [], [], [], 0)
     overrides = list(args.overrides)
+    threads = 1 if args.threads is None else int(args.threads)
+    if threads < 1:
+        raise ConfigError("--threads", f"must be >= 1, got {threads}")
     if existing and not args.resume:
         raise ConfigError("--out", f"{out} already holds a study; use --resume or another --out")
     experiments: list[tuple[str, Path]] = []
@@ -169,6 +178,11 @@ def make_plan(args: argparse.Namespace) -> Plan:
             raise ConfigError("--set", f"the study in {out} was made with --set {spec['overrides']}; "
                               "a resumed study keeps them (start another --out to change them)")
         overrides = list(spec["overrides"])
+        kept = int(spec.get("threads", 1))
+        if args.threads is not None and threads != kept:
+            raise ConfigError("--threads", f"the study in {out} runs with --threads {kept}; a resumed "
+                              "study keeps it (start another --out to change it)")
+        threads = kept
         experiments = [(e["name"], Path(e["path"])) for e in spec["experiments"]]
         seeds = sorted(set(seeds) | set(spec["seeds"]))
     for path in paths:
@@ -198,7 +212,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
             except ConfigError as err:
                 raise ConfigError(f"{name}/seed{seed}: {err.field}", err.problem) from None
     return Plan(out, [(n, str(p)) for n, p in experiments], seeds, overrides, tasks,
-                len(experiments) * len(seeds))
+                len(experiments) * len(seeds), threads)
 
 
 def _prepare(plan: Plan) -> list[RunTask]:
@@ -209,7 +223,7 @@ def _prepare(plan: Plan) -> list[RunTask]:
     plan.out.mkdir(parents=True, exist_ok=True)
     checkpoint.atomic_write_json(plan.out / SPEC_FILE, {
         "experiments": [{"name": n, "path": p} for n, p in plan.experiments],
-        "seeds": plan.seeds, "overrides": plan.overrides})
+        "seeds": plan.seeds, "overrides": plan.overrides, "threads": plan.threads})
     tasks = []
     for task in plan.tasks:
         if not task.resume:
@@ -217,7 +231,7 @@ def _prepare(plan: Plan) -> list[RunTask]:
         keys = record_overrides(Path(task.run_dir), plan.overrides)
         write_status(Path(task.run_dir), {"status": "queued"})
         tasks.append(RunTask(task.experiment, task.seed, task.run_dir, task.config, task.resume,
-                             hparams_of(task.config, keys)))
+                             hparams_of(task.config, keys), plan.threads))
     return tasks
 
 

@@ -61,6 +61,8 @@ class RunTask:
     """Continue from the run directory's checkpoint and results."""
     hparams: dict = field(default_factory=dict)
     """Overridden fields and their values, logged as TensorBoard hyperparameters."""
+    threads: int = 1
+    """BLAS / OpenMP / torch threads of the run (the study's `--threads`)."""
 
 
 def write_status(run_dir: Path, status: dict) -> None:
@@ -81,15 +83,16 @@ def read_status(run_dir: Path) -> dict:
 _LIMITS: Any = None
 
 
-def _one_thread() -> None:
-    """One BLAS / OpenMP / torch thread in this process (results independent of the backend)."""
+def _set_threads(n: int) -> None:
+    """n BLAS / OpenMP / torch threads in this process from now on (the same for every run of a
+    study, whichever backend or worker runs it)."""
     global _LIMITS
     import torch
     from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(1)
-    if _LIMITS is None:
-        _LIMITS = threadpool_limits(limits=1)
+    torch.set_num_threads(n)
+    if _LIMITS is None or _LIMITS[0] != n:
+        _LIMITS = (n, threadpool_limits(limits=n))
 
 
 @contextmanager
@@ -119,7 +122,7 @@ def run_one(task: RunTask) -> dict:
     traceback goes to the run's log.txt.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
-    _one_thread()
+    _set_threads(task.threads)
     run_dir = Path(task.run_dir)
     write_status(run_dir, {"status": "running"})
     with _output_to(run_dir / LOG_FILE):
@@ -134,6 +137,11 @@ def run_one(task: RunTask) -> dict:
             traceback.print_exc()
             status = {"status": "failed", "error": describe_error(err, 400)}
     status["wall_time_s"] = time.perf_counter() - tic
+    import torch
+    from threadpoolctl import threadpool_info
+
+    status["threads"] = {"torch": torch.get_num_threads(),
+                         "blas": max((i["num_threads"] for i in threadpool_info()), default=1)}
     write_status(run_dir, status)
     return status
 

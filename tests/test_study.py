@@ -340,6 +340,28 @@ def test_an_existing_study_is_not_overwritten(reference, capsys):
     assert (reference["out"] / "study_spec.json").read_text() == before
 
 
+def test_runs_use_the_studys_thread_count(reference, tmp_path, capsys):
+    """Every run has one torch and one BLAS thread by default; `--threads 2` gives each run two,
+    is kept in the spec, and a resumed study refuses another count."""
+    for run_dir in (reference["out"] / "peg_robust").glob("seed*"):
+        assert read_status(run_dir)["threads"] == {"torch": 1, "blas": 1}
+    out = tmp_path / "two"
+    args = [str(ROOT / "experiments/peg_mdgps"), "--seeds", "0", "--jobs", "1", "--out", str(out), "--quiet",
+            *sets(CI_GPS, {"gps.iterations": 1})]
+    assert study.main([*args, "--threads", "2"]) == 0
+    assert read_status(out / "peg_mdgps" / "seed0")["threads"] == {"torch": 2, "blas": 2}
+    assert json.loads((out / "study_spec.json").read_text())["threads"] == 2
+    capsys.readouterr()
+    assert study.main([*args, "--resume", "--threads", "1"]) == 2
+    assert "runs with --threads 2" in capsys.readouterr().err
+    assert study.main([*args, "--resume"]) == 0  # keeps 2
+    capsys.readouterr()
+    assert study.main([str(ROOT / "experiments/peg_mdgps"), "--seeds", "0", "--out", str(tmp_path / "zero"),
+                       "--threads", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --threads: must be >= 1, got 0"
+    assert not (tmp_path / "zero").exists()
+
+
 def test_monitor_hparams_refuses_undocumented_metrics(tmp_path):
     from gps_idg.monitor import Monitor
 

@@ -22,6 +22,11 @@ time, BLAS limited to one thread, so CPU and wall agree on an idle machine) unti
 comes within ``--rel-tol`` |J*| of J*, and the whole run's. The goal of issue 16 is judged on CPU
 time: ours reaches J* in no more iterations and no more CPU time than DDP. The two solvers run
 alternately ``--repeats`` times in one process and the best time of each is kept.
+
+``--game-gamma G`` adds our iDG on the same task with the adversary's penalty -G g(v) in the
+running cost, from zero disturbance, with the same solver settings: crocoddyl solves
+minimisation problems only, so for the game the comparison is at a large G, where the
+disturbance is nearly zero and the game's value approaches the minimisation's J* from above.
 """
 
 from __future__ import annotations
@@ -140,6 +145,40 @@ def run_ours(env: Any, cost: Any, config: Any) -> dict:
             "total": total, "iterations": res.iterations, "reason": res.reason}
 
 
+def game_cost(name: str, env: Any, cost: Any, gamma: float) -> Any:
+    """The task cost with the adversary's penalty -gamma g(v) added to its running part (the
+    peg: quadratic g with unit weights; the youBot: the stage's cosh penalty)."""
+    from gps_idg.maths import costs
+    from gps_idg.maths.action_costs import DisturbancePenalty
+
+    if name == "youbot":
+        from gps_idg.stages.trajopt import TrajOptStageConfig
+        from gps_idg.stages.trajopt_solve import stage_cost
+
+        return stage_cost(TrajOptStageConfig(solver="idg", goals=(0,)), env.goal, gamma)
+    running = costs.CostSum(*cost.running.terms, ("disturbance", DisturbancePenalty(gamma), 1.0))
+    return costs.TrajectoryCost(running=running, final=cost.final)
+
+
+def run_game(env: Any, cost: Any, config: Any) -> dict:
+    """Our iDG from zero torques and zero disturbance: costs per iteration and their CPU times."""
+    from gps_idg.maths.ilqg import Model, idg
+
+    record = {"J": [], "cpu": []}
+
+    def callback(iteration: int, J: float) -> None:
+        record["J"].append(J)
+        record["cpu"].append(time.process_time())
+
+    model = Model.from_env(env)
+    start = time.process_time()
+    res = idg(model, cost, np.asarray(env.x0, dtype=float), np.zeros((env.T, env.dU)),
+              np.zeros((env.T, env.dV)), config=config, callback=callback)
+    total = time.process_time() - start
+    return {"J": [float(res.cost[0])] + record["J"], "cpu": [0.0] + [c - start for c in record["cpu"]],
+            "total": total, "iterations": res.iterations, "reason": res.reason}
+
+
 def reach(run: dict, target: float, tol: float) -> tuple[int | None, float | None]:
     """(first iteration whose J <= target + tol, its CPU time), or (None, None)."""
     for i, (J, cpu) in enumerate(zip(run["J"], run["cpu"])):
@@ -158,6 +197,9 @@ def main() -> None:
     ap.add_argument("--rel-tol", type=float, default=1e-3, help="'reached' means J <= J* + rel_tol |J*|")
     ap.add_argument("--mu-init", type=float, default=None, help="our initial regulariser (default: ours)")
     ap.add_argument("--c-accept", type=float, default=None, help="our acceptance ratio (default: ours)")
+    ap.add_argument("--game-gamma", type=float, default=None,
+                    help="also run iDG with this gamma (large: a weak adversary, so the game's value "
+                         "approaches the minimisation's) with the same settings")
     args = ap.parse_args()
     overrides = {k: v for k, v in (("mu_init", args.mu_init), ("c_accept", args.c_accept)) if v is not None}
     config = TrajOptConfig(max_iter=args.maxiter, tol_rel=1e-7, **overrides)
@@ -165,15 +207,21 @@ def main() -> None:
     for name in args.tasks:
         env, cost = peg_task() if name == "peg" else youbot_task()
         ddp, ours = [], []
+        games = []
         with threadpool_limits(1):
             for _ in range(args.repeats):
                 ddp.append(run_ddp(env, cost, args.maxiter))
                 ours.append(run_ours(env, cost, config))
+                if args.game_gamma is not None:
+                    games.append(run_game(env, game_cost(name, env, cost, args.game_gamma), config))
         target = ddp[0]["J"][-1]
         tol = args.rel_tol * abs(target)
         print(f"\n{name}: DDP's final cost J* = {target:.4f} (reached: within {tol:.2g})")
         rows = []
-        for label, runs in (("crocoddyl DDP", ddp), ("gps_idg iLQG", ours)):
+        solvers = [("crocoddyl DDP", ddp), ("gps_idg iLQG", ours)]
+        if games:
+            solvers.append((f"iDG g={args.game_gamma:g}", games))
+        for label, runs in solvers:
             hits = [reach(r, target, tol) for r in runs]
             it = hits[0][0]
             cpu = min(h[1] for h in hits) if it is not None else None
@@ -183,11 +231,12 @@ def main() -> None:
             print(f"  {label:14s}: final J {runs[0]['J'][-1]:10.4f} after {runs[0]['iterations']:3d} iterations "
                   f"({total:.2f} s CPU); reaches J* at iteration "
                   f"{it if it is not None else 'never'}" + (f" after {cpu:.2f} s CPU" if cpu is not None else "") + why)
-        (di, dc), (oi, oc) = rows
-        if oi is not None and di is not None:
-            print(f"  ours / DDP to J*: iterations {oi}/{di}, CPU time ratio {oc / max(dc, 1e-9):.2f}")
-        else:
-            print("  ours never reaches DDP's final cost" if oi is None else "  DDP never reaches its own cost?")
+        (di, dc) = rows[0]
+        for (label, _), (oi, oc) in zip(solvers[1:], rows[1:]):
+            if oi is not None and di is not None:
+                print(f"  {label} / DDP to J*: iterations {oi}/{di}, CPU time ratio {oc / max(dc, 1e-9):.2f}")
+            else:
+                print(f"  {label} never reaches DDP's final cost")
 
 
 if __name__ == "__main__":

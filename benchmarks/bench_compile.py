@@ -45,28 +45,26 @@ def _env(cache: Path) -> dict:
             "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def timed_install_compile(cache: Path) -> tuple[float, float]:
-    """(wall s, CPU s) of `python -m gps_idg.maths.kernels` (the install step) using `cache`."""
+def _timed(cmd: list[str], cache: Path, what: str) -> tuple[float, float]:
+    """(wall s, CPU s) of `cmd` in a fresh process using `cache`; exits with `what` failed."""
     cpu, tic = _children_cpu(), time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "gps_idg.maths.kernels", "--quiet"], cwd=ROOT,
-                          env=_env(cache), capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(cache), capture_output=True, text=True)
     wall, cpu = time.perf_counter() - tic, _children_cpu() - cpu
     if proc.returncode != 0:
-        raise SystemExit(f"kernel compilation failed: {proc.stderr.strip().splitlines()[-1:]}")
+        raise SystemExit(f"{what} failed: {proc.stderr.strip().splitlines()[-1:]}")
     return wall, cpu
+
+
+def timed_install_compile(cache: Path) -> tuple[float, float]:
+    """(wall s, CPU s) of `python -m gps_idg.maths.kernels` (the install step) using `cache`."""
+    return _timed([sys.executable, "-m", "gps_idg.maths.kernels", "--quiet"], cache, "kernel compilation")
 
 
 def timed_run(experiment: str, cache: Path, out: Path) -> tuple[float, float]:
     """(wall s, CPU s) of one CI-sized `gps_idg.run` in a fresh process using `cache`."""
-    env = _env(cache)
     cmd = [sys.executable, "-m", "gps_idg.run", str(ROOT / "experiments" / experiment), "--quiet",
            "--workers", "1", "--logdir", str(out), *sets(SMALL)]
-    cpu, tic = _children_cpu(), time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
-    wall, cpu = time.perf_counter() - tic, _children_cpu() - cpu
-    if proc.returncode != 0:
-        raise SystemExit(f"{experiment} failed: {proc.stderr.strip().splitlines()[-1:]}")
-    return wall, cpu
+    return _timed(cmd, cache, experiment)
 
 
 def main() -> int:

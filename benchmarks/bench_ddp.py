@@ -126,9 +126,10 @@ def run_ddp(env: Any, cost: Any, maxiter: int) -> dict:
             "iterations": int(solver.iter) + 1}
 
 
-def run_ours(env: Any, cost: Any, config: Any) -> dict:
-    """Our iLQG from zero torques: costs per iteration and their CPU times."""
-    from gps_idg.maths.ilqg import Model, ilqg
+def run_ours(env: Any, cost: Any, config: Any, game: bool = False) -> dict:
+    """Our iLQG (or, with `game`, iDG from zero disturbance) from zero torques: costs per
+    iteration and their CPU times."""
+    from gps_idg.maths.ilqg import Model, idg, ilqg
 
     record = {"J": [], "cpu": []}
 
@@ -137,9 +138,12 @@ def run_ours(env: Any, cost: Any, config: Any) -> dict:
         record["cpu"].append(time.process_time())
 
     model = Model.from_env(env)
+    x0, us0 = np.asarray(env.x0, dtype=float), np.zeros((env.T, env.dU))
     start = time.process_time()
-    res = ilqg(model, cost, np.asarray(env.x0, dtype=float), np.zeros((env.T, env.dU)), config=config,
-               callback=callback)
+    if game:
+        res = idg(model, cost, x0, us0, np.zeros((env.T, env.dV)), config=config, callback=callback)
+    else:
+        res = ilqg(model, cost, x0, us0, config=config, callback=callback)
     total = time.process_time() - start
     return {"J": [float(res.cost[0])] + record["J"], "cpu": [0.0] + [c - start for c in record["cpu"]],
             "total": total, "iterations": res.iterations, "reason": res.reason}
@@ -158,25 +162,6 @@ def game_cost(name: str, env: Any, cost: Any, gamma: float) -> Any:
         return stage_cost(TrajOptStageConfig(solver="idg", goals=(0,)), env.goal, gamma)
     running = costs.CostSum(*cost.running.terms, ("disturbance", DisturbancePenalty(gamma), 1.0))
     return costs.TrajectoryCost(running=running, final=cost.final)
-
-
-def run_game(env: Any, cost: Any, config: Any) -> dict:
-    """Our iDG from zero torques and zero disturbance: costs per iteration and their CPU times."""
-    from gps_idg.maths.ilqg import Model, idg
-
-    record = {"J": [], "cpu": []}
-
-    def callback(iteration: int, J: float) -> None:
-        record["J"].append(J)
-        record["cpu"].append(time.process_time())
-
-    model = Model.from_env(env)
-    start = time.process_time()
-    res = idg(model, cost, np.asarray(env.x0, dtype=float), np.zeros((env.T, env.dU)),
-              np.zeros((env.T, env.dV)), config=config, callback=callback)
-    total = time.process_time() - start
-    return {"J": [float(res.cost[0])] + record["J"], "cpu": [0.0] + [c - start for c in record["cpu"]],
-            "total": total, "iterations": res.iterations, "reason": res.reason}
 
 
 def reach(run: dict, target: float, tol: float) -> tuple[int | None, float | None]:
@@ -213,7 +198,7 @@ def main() -> None:
                 ddp.append(run_ddp(env, cost, args.maxiter))
                 ours.append(run_ours(env, cost, config))
                 if args.game_gamma is not None:
-                    games.append(run_game(env, game_cost(name, env, cost, args.game_gamma), config))
+                    games.append(run_ours(env, game_cost(name, env, cost, args.game_gamma), config, game=True))
         target = ddp[0]["J"][-1]
         tol = args.rel_tol * abs(target)
         print(f"\n{name}: DDP's final cost J* = {target:.4f} (reached: within {tol:.2g})")

@@ -68,7 +68,7 @@ def load_gps(run_dir: str | Path) -> Any:
 def compare(gps: Any) -> list[dict]:
     """The per-condition records of the module docstring for a restored GPS loop."""
     from gps_idg import sampling
-    from gps_idg.loop.metrics import rollout_metrics
+    from gps_idg.loop.metrics import _metrics
 
     teachers = gps.local.controllers
     runs = {"teacher": sampling.sample_noiseless(gps.envs, teachers),
@@ -78,7 +78,7 @@ def compare(gps: Any) -> list[dict]:
     u_network = gps.policy.act(0, gps.observation(X))  # the mean (the policy is stationary)
     e = u_network - u_teacher
     error = np.einsum("mtu,mtuv,mtv->mt", e, teachers.inv_pol_covar, e)
-    metrics = {who: {k: v[:, 0] for k, v in rollout_metrics(gps.envs, s).items()} for who, s in runs.items()}
+    metrics = {who: _metrics(gps.envs, s) for who, s in runs.items()}
     records = []
     for m, condition in enumerate(gps.task.train_conditions):
         r: dict[str, Any] = {"condition": int(condition)}

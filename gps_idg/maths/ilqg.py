@@ -103,8 +103,8 @@ class TrajOptConfig:
     schedule: Literal["tassa", "paper"] = "tassa"
     """Regularisation schedule (module docstring)."""
     mu_init: float = 1e-6
-    """Initial regulariser (Tassa's mu_min; the seed paper's rho0 = 1 damps the first iterations:
-    on the peg iLQG needed 21 iterations to DDP's 3 from it, docs/idg.md)."""
+    """Initial regulariser (Tassa's mu_min). From the seed paper's rho0 = 1 (with c = 0.5) iLQG on
+    the peg stops at J = 26.3 where DDP reaches -4.63 (docs/idg.md)."""
     mu_min: float = 1e-6
     """Smallest nonzero regulariser."""
     mu_max: float = 1e10
@@ -113,7 +113,6 @@ class TrajOptConfig:
     """The tol_grad stop needs mu below this (Tassa's value); larger mu shrink the feedforward."""
     delta0: float = 2.0
     """Tassa schedule: minimal factor of change of mu."""
-
     paper_increase: float = 1.1
     """Paper schedule: factor on a failed backward pass or line search."""
     paper_decrease: float = 0.09

@@ -49,7 +49,7 @@ def compile_kernel(name: str) -> float:
     if which == "lqr":
         kernels.lqr_pass(Fm, fv, Cm, cv, 0.0, V, v)
     else:
-        Cm[..., 4, 4] = -1.0  # the maximiser's block concave: a saddle
+        Cm[..., -1, -1] = -1.0  # the maximiser's (last, one-entry) block concave: a saddle
         kernels.game_pass(Fm, fv, Cm, cv, 1, 0.0, 0.0, V, v)
     return time.perf_counter() - tic
 

@@ -4,11 +4,11 @@ Runs a CI-sized experiment (one GPS iteration and a one-gamma sweep, tests/ci_se
 in fresh processes with the same, initially empty `NUMBA_CACHE_DIR`: the first run compiles
 every kernel it uses, the second loads them from the cache. The difference is the compile cost
 a first run pays (issue target: at most 10 s on a quiet machine), printed in wall and CPU time
-(children's rusage) for the main job's kind of run (`peg_robust`: LQR kernels) and for robust GPS
+(children's rusage) for the main job's kind of run (`peg_robust`: the LQR kernels and the S-step's) and for robust GPS
 (`peg_robust_idg`: the game kernels as well).
 
 The install commands (README, `.ci/run`) then run `python -m gps_idg.maths.kernels`, which
-compiles all four kernels at once in two processes: the second table times that step on a clean
+compiles all five kernels at once in two processes: the second table times that step on a clean
 cache and then the first run after it, against a warm run; its last column is what the first run
 after such an install still pays to compile (the issue's goal: at most 10 s).
 
@@ -87,7 +87,7 @@ def main() -> int:
         cache = work / "cache_installed"
         install = timed_install_compile(cache)
         print(f"\ninstall step `python -m gps_idg.maths.kernels` on a clean cache: "
-              f"{install[0]:.1f} s wall / {install[1]:.1f} s CPU (all four kernels)")
+              f"{install[0]:.1f} s wall / {install[1]:.1f} s CPU (all five kernels)")
         print("experiment         first run after it wall / CPU (s)   still compiling wall / CPU (s)")
         for name in args.only:
             first = timed_run(name, cache, work / f"{name}_installed")

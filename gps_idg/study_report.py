@@ -20,7 +20,7 @@ CSV_COLUMNS = (
     "experiment", "seed", "status",
     "train_success_rate", "heldout_success_rate", "train_success_rate_noisy", "heldout_success_rate_noisy",
     "first_full_success_iteration", "local_success_rate", "final_best_of_last_three", "rejected_steps",
-    "final_cost_mean", "nominal_cost",
+    "final_cost_mean", "train_success_curve_mean", "heldout_success_curve_mean", "nominal_cost",
     "gamma_star", "gamma_star_censored", "gamma_cost_double", "gamma_cost_double_censored", "tradeoff_area",
     "gammas_not_judged", "error", "wall_time_s",
 )
@@ -39,6 +39,9 @@ METRICS: dict[str, tuple[str, str]] = {
                                  "evaluated iterations, else 0"),
     "rejected_steps": ("plain", "condition-steps the guarded step rejected over the run"),
     "final_cost_mean": ("plain", "mean sample cost of the last evaluated GPS iteration"),
+    "train_success_curve_mean": ("plain", "mean over the evaluated GPS iterations of the noiseless "
+                                 "training success rate: the height of the whole learning curve"),
+    "heldout_success_curve_mean": ("plain", "the same over the held-out conditions"),
     "nominal_cost": ("plain", "policy cost without disturbance (robustness stage)"),
     "gamma_star": ("censored_log", "gamma* of the robustness sweep, on log10; left-censored when every "
                    "gamma passes, right-censored when the largest fails"),
@@ -46,6 +49,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "tradeoff_area": ("plain", "area of the performance-robustness tradeoff curve"),
 }
 """The aggregated metrics: kind (plain, censored, censored on log10) and meaning."""
+
+CURVE_RATES = ("train_success", "heldout_success", "train_success_noisy")
+"""Per-iteration success rates of a run's learning curve (the mean over conditions of each
+evaluated iteration's record); study.json's ``curves`` summarises them and ``cost_mean`` per
+iteration over seeds."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -104,10 +112,14 @@ def _record(name: str, seed: int, run_dir: Path) -> dict:
                 row["_censoring"][key] = (censoring, value)
     row["_curves"] = {
         "iteration": [h.get("iteration", i) for i, h in enumerate(iterations)],
-        "train_success": [float(sum(h["train_success"]) / len(h["train_success"]))
-                          if h.get("train_success") else None for h in iterations],
+        **{key: [float(sum(h[key]) / len(h[key])) if h.get(key) else None for h in iterations]
+           for key in CURVE_RATES},
         "cost_mean": [h.get("cost_mean") for h in iterations],
     }
+    if final:
+        for key in ("train_success", "heldout_success"):
+            rates = [v for v in row["_curves"][key] if v is not None]
+            row[f"{key}_curve_mean"] = float(sum(rates) / len(rates)) if rates else None
     per_gamma = rob.get("per_gamma") or []
     row["_robustness"] = {
         "gamma": [r["gamma"] for r in per_gamma],
@@ -160,6 +172,26 @@ def _summary(done: list[dict], metric: str) -> dict | None:
     return st.summarise_censored(values, censoring, log=kind == "censored_log")
 
 
+def _curve_bands(done: list[dict]) -> dict:
+    """Per iteration, the median and quartiles over the finished runs of each learning-curve
+    quantity (None where no run has a value): study.json's ``curves`` of one experiment."""
+    import numpy as np
+
+    if not done:
+        return {}
+    xs = sorted({x for r in done for x in r["_curves"]["iteration"]})
+    out: dict[str, Any] = {"iteration": xs, "n_runs": len(done)}
+    for key in (*CURVE_RATES, "cost_mean"):
+        _, m = _matrix(done, "_curves", key, "iteration")
+        band = {}
+        for name, q in (("median", 50), ("q25", 25), ("q75", 75)):
+            with np.errstate(all="ignore"):
+                col = [None if np.isnan(c).all() else float(np.nanpercentile(c, q)) for c in m.T]
+            band[name] = col
+        out[key] = band
+    return out
+
+
 def aggregate(records: list[dict], spec: dict) -> dict:
     """study.json: per-experiment summaries and paired comparisons (seeded, deterministic)."""
     from gps_idg import study_stats as st
@@ -178,6 +210,7 @@ def aggregate(records: list[dict], spec: dict) -> dict:
             "n_failed": sum(r["status"] == "failed" for r in rows),
             "n_incomplete": sum(r["status"] == "incomplete" for r in rows),
             "metrics": metrics,
+            "curves": _curve_bands(done),
         }
     comparisons = []
     for i, a in enumerate(names):
@@ -393,7 +426,7 @@ def summary_table(stats: dict) -> str:
         cells = [f"{_fmt(e['metrics'].get(c))}{_fmt_iqr(e['metrics'].get(c))}" for c in cols]
         lines.append(f"{name} | {e['n_done']}/{e['n_failed']}/{e['n_runs']} | " + " | ".join(cells))
     for comp in stats["comparisons"]:
-        for metric in ("train_success_rate", "gamma_star"):
+        for metric in ("train_success_rate", "train_success_curve_mean", "gamma_star"):
             m = comp["metrics"].get(metric)
             if not m:
                 continue

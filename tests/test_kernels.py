@@ -237,10 +237,10 @@ def test_read_only_and_writable_inputs_share_one_compilation(game):
 
 
 def test_install_step_caches_the_kernels_every_pass_uses():
-    """`python -m gps_idg.maths.kernels` (the README's install step) leaves all four kernels in
+    """`python -m gps_idg.maths.kernels` (the README's install step) leaves all five kernels in
     numba's disk cache with the signatures the public passes call them with: a fresh process
     that then runs lqr_backward and game_backward in both layouts (peg-sized rows, youBot-sized
-    lanes) loads every kernel from the cache and compiles none."""
+    lanes) and an S-step loads every kernel from the cache and compiles none."""
     import os
     import subprocess
     import sys
@@ -249,7 +249,7 @@ def test_install_step_caches_the_kernels_every_pass_uses():
     done = subprocess.run([sys.executable, "-m", "gps_idg.maths.kernels", "--jobs", "2"], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.count(" ready in ") == 4, done.stdout
+    assert done.stdout.count(" ready in ") == 5, done.stdout
     probe = """
 import numpy as np
 from gps_idg.maths import kernels
@@ -265,8 +265,14 @@ for B, dX, dU in ((4, 26, 7), (8, 6, 4)):
     cv = rng.normal(size=(B, 3, n))
     lqr_backward(Fm[..., :dX + dU], np.zeros((B, 3, dX)), Cm[..., :dX + dU, :dX + dU], cv[..., :dX + dU])
     game_backward(Fm, np.zeros((B, 3, dX)), Cm, cv, dU)
+from gps_idg.maths.kernels import mlp
+from gps_idg.policies.neural import GaussianMLPPolicy
+from gps_idg.policies.neural_config import SStepConfig
+X = rng.normal(size=(40, 26))
+GaussianMLPPolicy(26, 7).fit(X, X[:, :7], np.broadcast_to(np.eye(7), (40, 7, 7)),
+                             config=SStepConfig(iterations=30, loss_every=10, weight_decay=0))
 stats = [k.stats for k in (kernels.rows.lqr_kernel, kernels.rows.game_kernel,
-                           kernels.lanes.lqr_kernel, kernels.lanes.game_kernel)]
+                           kernels.lanes.lqr_kernel, kernels.lanes.game_kernel, mlp.adam_regression)]
 print(all(sum(s.cache_hits.values()) == 1 for s in stats), sum(sum(s.cache_misses.values()) for s in stats))
 """
     out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=600)

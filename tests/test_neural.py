@@ -226,3 +226,65 @@ def test_fused_adam_needs_allocated_gradients():
     w = torch.zeros(3, requires_grad=True)
     with pytest.raises(ValueError, match="grad"):
         FusedAdam([w], lr=1e-3)
+
+
+@pytest.mark.parametrize("hidden", [(9, 7, 5), (42, 42)])
+def test_compiled_sstep_steps_as_torch_adam_on_autograd(hidden):
+    """The compiled S-step kernel against an independent oracle: torch.optim.Adam (not fused)
+    on autograd's gradients of the same precision-weighted loss, minibatch for minibatch with
+    the same order and weight decay. After 150 steps every weight agrees to float32 rounding,
+    and the recorded loss windows are the oracle's mean minibatch losses."""
+    rng = np.random.default_rng(3)
+    n, dX, dU, steps, window = 200, 6, 3, 150, 10
+    X, U = rng.normal(size=(n, dX)), rng.normal(size=(n, dU))
+    A = rng.normal(size=(n, dU, dU))
+    P = A @ np.swapaxes(A, 1, 2) + np.eye(dU)
+    wt = rng.uniform(0.5, 1.5, size=n)
+    cfg = SStepConfig(iterations=steps, batch_size=25, weight_decay=5e-3, loss_every=window)
+    pol = GaussianMLPPolicy(dX, dU, PolicyNetConfig(hidden=hidden), seed=2)
+    oracle = GaussianMLPPolicy(dX, dU, PolicyNetConfig(hidden=hidden), seed=2)
+    res = pol.fit(X, U, P, wt, seed=4, config=cfg)
+
+    oracle.obs_mean.copy_(pol.obs_mean)  # the normaliser the first fit set from X
+    oracle.obs_std.copy_(pol.obs_std)
+    Xt, Ut, Pt = oracle._training_tensors(X, U, P, normalise_weights(wt))
+    gen = torch.Generator().manual_seed(4)
+    order = torch.cat([torch.randperm(n, generator=gen) for _ in range(-(-steps * 25 // n))])[: steps * 25]
+    opt = torch.optim.Adam(oracle.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    losses = []
+    for idx in order.view(steps, 25):
+        r = Ut[idx] - oracle.net(Xt[idx])
+        loss = (r.unsqueeze(1) @ Pt[idx] @ r.unsqueeze(2)).sum() / 50.0
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    for got, want in zip(pol.net.parameters(), oracle.net.parameters()):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=2e-5)
+    np.testing.assert_allclose(res.losses, np.mean(np.reshape(losses, (-1, window)), axis=1), rtol=1e-4)
+    assert not torch.equal(pol._linears()[0].weight,
+                           GaussianMLPPolicy(dX, dU, PolicyNetConfig(hidden=hidden), seed=2)._linears()[0].weight)
+
+
+def test_compiled_and_torch_backends_agree():
+    """The two S-step backends from one start: the same network to float32 rounding after 500
+    steps, the same final loss and variance."""
+    X, U, P, _, _ = linear_data(6, M=2, N=3, T=20)
+    fits = []
+    for backend in ("compiled", "torch"):
+        pol = GaussianMLPPolicy(6, 3, seed=1)
+        res = pol.fit(X, U, P, seed=9, config=SStepConfig(iterations=500, backend=backend))
+        fits.append((pol, res))
+    (a, ra), (b, rb) = fits
+    for p, q in zip(a.net.parameters(), b.net.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-3, atol=1e-4)
+    assert ra.final_loss == pytest.approx(rb.final_loss, rel=1e-4)
+    np.testing.assert_array_equal(ra.var, rb.var)
+    np.testing.assert_allclose(ra.losses, rb.losses, rtol=1e-4)
+
+
+def test_unknown_sstep_backend_is_a_config_error():
+    from gps_idg.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="backend"):
+        SStepConfig(backend="jax")

@@ -372,3 +372,33 @@ def test_monitor_hparams_refuses_undocumented_metrics(tmp_path):
         monitor.hparams({"experiment": "x"}, {"made/up": 1.0})
     monitor.close()
     assert list(tmp_path.glob("events.out.tfevents.*"))
+
+
+def test_study_summarises_the_learning_curves(reference):
+    """study.json's ``curves``: per iteration, the median and quartiles over seeds of each run's
+    success rates and cost, recomputed here from the runs' results.json; each run's curve mean
+    (the height of its learning curve) is a column and a paired metric."""
+    import numpy as np
+
+    out = reference["out"]
+    stats = json.loads((out / "study.json").read_text())
+    rows = {(r["experiment"], r["seed"]): r for r in _rows(out / "study.csv")}
+    for name in ("peg_robust", "peg_robust_idg"):
+        curves = stats["experiments"][name]["curves"]
+        per_run = []
+        for seed in (0, 1):
+            its = json.loads((out / name / f"seed{seed}" / "results.json").read_text())["gps"]["iterations"]
+            rates = [float(np.mean(h["train_success"])) for h in its]
+            per_run.append(rates)
+            mean = float(rows[(name, str(seed))]["train_success_curve_mean"])
+            assert mean == pytest.approx(np.mean(rates))
+            costs = [h["cost_mean"] for h in its]
+        assert curves["iteration"] == list(range(len(per_run[0]))) and curves["n_runs"] == 2
+        m = np.array(per_run)
+        assert curves["train_success"]["median"] == pytest.approx(list(np.median(m, axis=0)))
+        assert curves["train_success"]["q25"] == pytest.approx(list(np.percentile(m, 25, axis=0)))
+        assert len(curves["cost_mean"]["median"]) == len(costs)
+        assert stats["experiments"][name]["metrics"]["train_success_curve_mean"]["n"] == 2
+    (comp,) = stats["comparisons"]
+    assert comp["metrics"]["train_success_curve_mean"]["n_pairs"] == 2
+    assert "peg_robust_idg - peg_robust: train_success_curve_mean median difference" in reference["stdout"]

@@ -135,15 +135,19 @@ class GPSConfig:
     """The initial LQR controller on guessed double-integrator dynamics (and init_var)."""
     init_gains: tuple[float, ...] = tuple(float(g) for g in 1.0 / PR2_GAINS)
     """Guessed acceleration per unit action of the double integrator (peg: 1 / PR2_GAINS)."""
-    dynamics: DynamicsConfig = DynamicsConfig()
-    """Learned dynamics and their GMM prior."""
+    dynamics: DynamicsConfig = DynamicsConfig(prior=GMMPriorConfig(max_iter=2))
+    """Learned dynamics and their GMM prior. At most 2 EM iterations per fit (the mixture's own
+    default is 5): the warm start carries EM on from the last GPS iteration. On the peg the
+    four fits of an iteration take half the time, and over seeds 0-9 of experiments/peg_mdgps
+    the learning curves stayed the same in distribution (docs/performance.md)."""
     policy: PolicyNetConfig = PolicyNetConfig()
     """Network architecture of the global policy (mdgps)."""
     sstep: SStepConfig = SStepConfig()
     """S-step settings (mdgps)."""
-    policy_prior: PolicyPriorConfig = PolicyPriorConfig(gmm=GMMPriorConfig(max_clusters=20))
+    policy_prior: PolicyPriorConfig = PolicyPriorConfig(gmm=GMMPriorConfig(max_clusters=20, max_iter=2))
     """Policy-linearisation prior (mdgps); at most 20 components, as in the original GPS peg
-    experiment (the seed paper's 40 components are the dynamics prior's)."""
+    experiment (the seed paper's 40 components are the dynamics prior's), and at most 2 EM
+    iterations per warm-started fit, as the dynamics prior."""
     evaluate_every: int = 1
     """Evaluate the noiseless controller (policy) every this many iterations (and at the end)."""
     eval_noisy_rollouts: int = 4

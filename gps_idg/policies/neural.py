@@ -12,12 +12,16 @@ P_nt = inv(pol_covar_t), and optional weights w_nt:
 - the loss of a minibatch B is
   (1 / (2 |B|)) sum_{b in B} (u_b - mean(x_b))' w_b P_b (u_b - mean(x_b)),
   plus weight decay (Adam's L2 term, = GPS's 0.005 * sum ||theta||^2 / 2 on all parameters);
-- Adam (``FusedAdam``: torch's fused CPU Adam kernel without the Optimizer wrapper, bit-identical
-  to ``torch.optim.Adam(fused=True)``), fixed learning rate, minibatches drawn from permutations of the data made by a
-  torch.Generator seeded from the given seed; a fresh optimiser per S-step (GPS kept Adam's
-  moments across S-steps; a fresh one keeps the checkpoint to the network's state_dict);
-  the gradients are written out by hand for this plain ReLU MLP (``minibatch_loss_and_grad``,
-  checked against autograd in the tests), 2.5x faster than autograd at this size;
+- Adam (torch.optim.Adam's update), fixed learning rate, minibatches drawn from permutations of
+  the data made by a torch.Generator seeded from the given seed; a fresh optimiser per S-step
+  (GPS kept Adam's moments across S-steps; a fresh one keeps the checkpoint to the network's
+  state_dict). Two backends run the loop (``SStepConfig.backend``): ``"compiled"`` (default)
+  runs all steps in one numba kernel (``gps_idg.maths.kernels.mlp``, BLAS for the products),
+  about 7x faster at the peg's size; ``"torch"`` steps PyTorch operators: gradients written out
+  by hand for this plain ReLU MLP (``minibatch_loss_and_grad``, checked against autograd in the
+  tests, 2.5x faster than autograd) and ``FusedAdam`` (torch's fused CPU Adam kernel without
+  the Optimizer wrapper, bit-identical to ``torch.optim.Adam(fused=True)``). The two agree to
+  float32 rounding step by step (tests/test_neural.py);
 - observation normalisation: mean and std (floored at 1e-3) of the first S-step's states, kept
   afterwards as buffers (part of ``state_dict``);
 - the variance in closed form, diagonal:  var = 1 / diag( (sum_nt P_nt + 2 count ent_reg I)
@@ -339,11 +343,13 @@ class GaussianMLPPolicy(nn.Module):
         order = order.view(iters, bs)
 
         linears = self._linears()
+        window = max(1, int(config.loss_every))
+        if config.backend == "compiled":
+            return self._train_compiled(linears, Xt, Ut, Pt, order, window, config)
         params = [p for layer in linears for p in (layer.weight, layer.bias)]
         for p in params:
             p.grad = torch.zeros_like(p)
         opt = FusedAdam(params, lr=config.lr, weight_decay=config.weight_decay)
-        window = max(1, int(config.loss_every))
         losses = torch.zeros(iters // window)
         acc = torch.zeros(())
         chunk = 500
@@ -364,3 +370,36 @@ class GaussianMLPPolicy(nn.Module):
         for p in params:
             p.grad = None
         return losses, final, time.perf_counter() - start
+
+    def _train_compiled(self, linears: list[nn.Linear], Xt: torch.Tensor, Ut: torch.Tensor,
+                        Pt: torch.Tensor, order: torch.Tensor, window: int, config: SStepConfig
+                        ) -> tuple[torch.Tensor, float, float]:
+        """``_train``'s loop in one call of the compiled kernel (``maths.kernels.mlp``): the
+        parameters go in as one flat float32 vector and come back into the layers."""
+        from threadpoolctl import threadpool_limits
+
+        from gps_idg.maths.kernels import mlp
+
+        sizes = np.array([linears[0].in_features] + [layer.out_features for layer in linears], dtype=np.int64)
+        theta = np.concatenate([np.concatenate([layer.weight.detach().numpy().ravel(),
+                                                layer.bias.detach().numpy()]) for layer in linears])
+        theta = np.ascontiguousarray(theta, dtype=np.float32)
+        exp_avg, exp_avg_sq = np.zeros_like(theta), np.zeros_like(theta)
+        iters = order.shape[0]
+        losses = np.zeros(iters // window, dtype=np.float32)
+        start = time.perf_counter()
+        limits = threadpool_limits(limits=config.num_threads, user_api="blas") if config.num_threads > 0 \
+            else contextlib.nullcontext()
+        with limits:
+            mlp.adam_regression(theta, sizes, Xt.numpy(), Ut.numpy(), np.ascontiguousarray(Pt.numpy()),
+                                order.numpy().astype(np.int64), float(config.lr), float(config.weight_decay),
+                                0.9, 0.999, 1e-8, exp_avg, exp_avg_sq, losses, int(window))
+        w_off, b_off, _ = mlp.flat_layout(tuple(int(s) for s in sizes))
+        with torch.no_grad(), _torch_threads(config.num_threads):
+            for layer, wo, bo in zip(linears, w_off, b_off):
+                n_w = layer.weight.numel()
+                layer.weight.copy_(torch.from_numpy(theta[wo: wo + n_w].reshape(layer.weight.shape)))
+                layer.bias.copy_(torch.from_numpy(theta[bo: bo + layer.bias.numel()]))
+            r = Ut - self.net(Xt)
+            final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * Xt.shape[0]))
+        return torch.from_numpy(losses), final, time.perf_counter() - start

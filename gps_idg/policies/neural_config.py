@@ -53,6 +53,11 @@ class SStepConfig:
     afterwards. 0 leaves the setting alone."""
     loss_every: int = 100
     """Record the mean minibatch loss over every this many steps in ``SStepResult.losses``."""
+    backend: str = "compiled"
+    """How the training loop runs: ``"compiled"`` (the whole loop in one numba kernel,
+    ``gps_idg.maths.kernels.mlp``; about 7x faster at the peg's size) or ``"torch"`` (PyTorch
+    operators step by step: the hand-written gradients and the fused Adam). The two agree to
+    float32 rounding."""
 
     def __post_init__(self) -> None:
         require(self.iterations >= 1, "iterations", f"must be >= 1, got {self.iterations}")
@@ -62,3 +67,5 @@ class SStepConfig:
         require(self.ent_reg >= 0, "ent_reg", f"must be >= 0, got {self.ent_reg}")
         require(self.num_threads >= 0, "num_threads", f"must be >= 0, got {self.num_threads}")
         require(self.loss_every >= 1, "loss_every", f"must be >= 1, got {self.loss_every}")
+        require(self.backend in ("compiled", "torch"), "backend",
+                f"must be 'compiled' or 'torch', got {self.backend!r}")

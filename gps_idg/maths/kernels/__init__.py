@@ -1,5 +1,8 @@
 """Compiled kernels of the LQR and LQ-game backward passes (numba, float64).
 
+(The package also holds ``mlp``, the S-step's compiled training loop, float32; it shares only
+the disk cache and the install step below with the backward passes.)
+
 ``lqr.lqr_backward`` and ``idg.game_backward`` check shapes, flatten the batch axes and call
 ``lqr_pass`` / ``game_pass`` here (their default ``backend="compiled"``); the readable per-step
 numpy recursion of ``gps_idg.maths.reference`` (``backend="reference"``) has the same interface
@@ -38,8 +41,8 @@ load it in well under a second. numba's cache sees changes to a kernel's own fil
 layout's kernels and helpers live in one file. The inputs always reach a kernel as read-only
 views (``_readonly``), so a kernel compiles once, whatever its callers pass (numba types
 read-only and writable arrays apart, and both kinds of caller exist).
-``python -m gps_idg.maths.kernels`` (``__main__.py``, the install step) compiles all four into
-the cache at once. ``benchmarks/bench_compile.py`` measures what a clean cache costs a CI-sized run: 8.0 s for
+``python -m gps_idg.maths.kernels`` (``__main__.py``, the install step) compiles all four, and
+``mlp``'s kernel, into the cache at once. ``benchmarks/bench_compile.py`` measures what a clean cache costs a CI-sized run: 8.0 s for
 peg_robust (the LQR kernel; 15.8 s when read-only and writable inputs compiled it twice),
 16.8 s for peg_robust_idg (the game kernel too).
 """

@@ -182,13 +182,16 @@ def main() -> None:
     ap.add_argument("--rel-tol", type=float, default=1e-3, help="'reached' means J <= J* + rel_tol |J*|")
     ap.add_argument("--mu-init", type=float, default=None, help="our initial regulariser (default: ours)")
     ap.add_argument("--c-accept", type=float, default=None, help="our acceptance ratio (default: ours)")
+    ap.add_argument("--mu-min", type=float, default=None, help="our smallest nonzero regulariser (default: ours)")
     ap.add_argument("--game-gamma", type=float, default=None,
                     help="also run iDG with this gamma (large: a weak adversary, so the game's value "
                          "approaches the minimisation's) with the same settings")
     args = ap.parse_args()
-    overrides = {k: v for k, v in (("mu_init", args.mu_init), ("c_accept", args.c_accept)) if v is not None}
+    overrides = {k: v for k, v in (("mu_init", args.mu_init), ("c_accept", args.c_accept),
+                                   ("mu_min", args.mu_min)) if v is not None}
     config = TrajOptConfig(max_iter=args.maxiter, tol_rel=1e-7, **overrides)
-    print(f"our settings: mu_init {config.mu_init:g}, c_accept {config.c_accept:g}, schedule {config.schedule}")
+    print(f"our settings: mu_init {config.mu_init:g}, mu_min {config.mu_min:g}, c_accept {config.c_accept:g}, "
+          f"schedule {config.schedule}")
     for name in args.tasks:
         env, cost = peg_task() if name == "peg" else youbot_task()
         ddp, ours = [], []

@@ -330,9 +330,7 @@ class GaussianMLPPolicy(nn.Module):
         time of the loop.
 
         The minibatch order (permutations of the data from a torch.Generator seeded by `seed`)
-        is drawn up front and gathered in chunks; the gradients are written by hand (the network
-        is a plain ReLU MLP; ``minibatch_loss_and_grad`` is checked against autograd in the
-        tests): 2.5x faster than autograd for this tiny net.
+        is drawn up front, the same for both backends (``_loop_compiled``, ``_loop_torch``).
         """
         n = Xt.shape[0]
         bs = int(config.batch_size)
@@ -344,8 +342,20 @@ class GaussianMLPPolicy(nn.Module):
 
         linears = self._linears()
         window = max(1, int(config.loss_every))
-        if config.backend == "compiled":
-            return self._train_compiled(linears, Xt, Ut, Pt, order, window, config)
+        start = time.perf_counter()
+        loop = self._loop_compiled if config.backend == "compiled" else self._loop_torch
+        losses = loop(linears, Xt, Ut, Pt, order, window, config)
+        with _torch_threads(config.num_threads), torch.no_grad():
+            r = Ut - self.net(Xt)
+            final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * n))
+        return losses, final, time.perf_counter() - start
+
+    def _loop_torch(self, linears: list[nn.Linear], Xt: torch.Tensor, Ut: torch.Tensor, Pt: torch.Tensor,
+                    order: torch.Tensor, window: int, config: SStepConfig) -> torch.Tensor:
+        """The training loop on PyTorch operators (``backend = "torch"``): the hand-written
+        gradients and ``FusedAdam``, the minibatches gathered in chunks of 500 steps; returns
+        the mean loss of every window."""
+        iters = order.shape[0]
         params = [p for layer in linears for p in (layer.weight, layer.bias)]
         for p in params:
             p.grad = torch.zeros_like(p)
@@ -353,7 +363,6 @@ class GaussianMLPPolicy(nn.Module):
         losses = torch.zeros(iters // window)
         acc = torch.zeros(())
         chunk = 500
-        start = time.perf_counter()
         with _torch_threads(config.num_threads), torch.no_grad():
             for c0 in range(0, iters, chunk):
                 idx = order[c0 : c0 + chunk]
@@ -365,17 +374,16 @@ class GaussianMLPPolicy(nn.Module):
                     if i % window == 0:
                         losses[i // window - 1] = acc / window
                         acc.zero_()
-            r = Ut - self.net(Xt)
-            final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * n))
         for p in params:
             p.grad = None
-        return losses, final, time.perf_counter() - start
+        return losses
 
-    def _train_compiled(self, linears: list[nn.Linear], Xt: torch.Tensor, Ut: torch.Tensor,
-                        Pt: torch.Tensor, order: torch.Tensor, window: int, config: SStepConfig
-                        ) -> tuple[torch.Tensor, float, float]:
-        """``_train``'s loop in one call of the compiled kernel (``maths.kernels.mlp``): the
-        parameters go in as one flat float32 vector and come back into the layers."""
+    def _loop_compiled(self, linears: list[nn.Linear], Xt: torch.Tensor, Ut: torch.Tensor,
+                       Pt: torch.Tensor, order: torch.Tensor, window: int, config: SStepConfig
+                       ) -> torch.Tensor:
+        """The training loop in one call of the compiled kernel (``maths.kernels.mlp``): the
+        parameters go in as one flat float32 vector and come back into the layers; returns the
+        mean loss of every window."""
         from threadpoolctl import threadpool_limits
 
         from gps_idg.maths.kernels import mlp
@@ -385,9 +393,7 @@ class GaussianMLPPolicy(nn.Module):
                                                 layer.bias.detach().numpy()]) for layer in linears])
         theta = np.ascontiguousarray(theta, dtype=np.float32)
         exp_avg, exp_avg_sq = np.zeros_like(theta), np.zeros_like(theta)
-        iters = order.shape[0]
-        losses = np.zeros(iters // window, dtype=np.float32)
-        start = time.perf_counter()
+        losses = np.zeros(order.shape[0] // window, dtype=np.float32)
         limits = threadpool_limits(limits=config.num_threads, user_api="blas") if config.num_threads > 0 \
             else contextlib.nullcontext()
         with limits:
@@ -395,11 +401,9 @@ class GaussianMLPPolicy(nn.Module):
                                 order.numpy().astype(np.int64), float(config.lr), float(config.weight_decay),
                                 0.9, 0.999, 1e-8, exp_avg, exp_avg_sq, losses, int(window))
         w_off, b_off, _ = mlp.flat_layout(tuple(int(s) for s in sizes))
-        with torch.no_grad(), _torch_threads(config.num_threads):
+        with torch.no_grad():
             for layer, wo, bo in zip(linears, w_off, b_off):
                 n_w = layer.weight.numel()
                 layer.weight.copy_(torch.from_numpy(theta[wo: wo + n_w].reshape(layer.weight.shape)))
                 layer.bias.copy_(torch.from_numpy(theta[bo: bo + layer.bias.numel()]))
-            r = Ut - self.net(Xt)
-            final = float((r.unsqueeze(1) @ Pt @ r.unsqueeze(2)).sum() / (2.0 * Xt.shape[0]))
-        return torch.from_numpy(losses), final, time.perf_counter() - start
+        return torch.from_numpy(losses)

@@ -183,12 +183,8 @@ def _curve_bands(done: list[dict]) -> dict:
     out: dict[str, Any] = {"iteration": xs, "n_runs": len(done)}
     for key in (*CURVE_RATES, "cost_mean"):
         _, m = _matrix(done, "_curves", key, "iteration")
-        band = {}
-        for name, q in (("median", 50), ("q25", 25), ("q75", 75)):
-            with np.errstate(all="ignore"):
-                col = [None if np.isnan(c).all() else float(np.nanpercentile(c, q)) for c in m.T]
-            band[name] = col
-        out[key] = band
+        out[key] = {name: [None if np.isnan(v) else float(v) for v in values]
+                    for name, values in zip(("median", "q25", "q75"), _quartiles(m))}
     return out
 
 
@@ -244,14 +240,23 @@ def aggregate(records: list[dict], spec: dict) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def _band(ax, x, matrix, label: str, color) -> None:
-    import numpy as np
+def _quartiles(matrix):
+    """Per column of a [runs, x] matrix with NaN gaps: (median, q25, q75) over the runs (NaN
+    where a column has no value)."""
     import warnings
+
+    import numpy as np
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(matrix, axis=0)
-        lo, hi = np.nanpercentile(matrix, 25, axis=0), np.nanpercentile(matrix, 75, axis=0)
+        return (np.nanmedian(matrix, axis=0), np.nanpercentile(matrix, 25, axis=0),
+                np.nanpercentile(matrix, 75, axis=0))
+
+
+def _band(ax, x, matrix, label: str, color) -> None:
+    import numpy as np
+
+    med, lo, hi = _quartiles(matrix)
     ok = np.isfinite(med)
     if not ok.any():
         return

@@ -388,7 +388,8 @@ class GaussianMLPPolicy(nn.Module):
 
         from gps_idg.maths.kernels import mlp
 
-        sizes = np.array([linears[0].in_features] + [layer.out_features for layer in linears], dtype=np.int64)
+        sizes = (linears[0].in_features, *(layer.out_features for layer in linears))
+        w_off, b_off, _ = mlp.flat_layout(sizes)
         theta = np.concatenate([np.concatenate([layer.weight.detach().numpy().ravel(),
                                                 layer.bias.detach().numpy()]) for layer in linears])
         theta = np.ascontiguousarray(theta, dtype=np.float32)
@@ -397,10 +398,10 @@ class GaussianMLPPolicy(nn.Module):
         limits = threadpool_limits(limits=config.num_threads, user_api="blas") if config.num_threads > 0 \
             else contextlib.nullcontext()
         with limits:
-            mlp.adam_regression(theta, sizes, Xt.numpy(), Ut.numpy(), np.ascontiguousarray(Pt.numpy()),
+            mlp.adam_regression(theta, np.array(sizes, dtype=np.int64), w_off, b_off, Xt.numpy(), Ut.numpy(),
+                                np.ascontiguousarray(Pt.numpy()),
                                 order.numpy().astype(np.int64), float(config.lr), float(config.weight_decay),
                                 0.9, 0.999, 1e-8, exp_avg, exp_avg_sq, losses, int(window))
-        w_off, b_off, _ = mlp.flat_layout(tuple(int(s) for s in sizes))
         with torch.no_grad():
             for layer, wo, bo in zip(linears, w_off, b_off):
                 n_w = layer.weight.numel()

@@ -42,13 +42,14 @@ def _compile_mlp() -> float:
     from gps_idg.maths.kernels import mlp
 
     sizes = np.array([3, 4, 2], dtype=np.int64)
-    theta = np.zeros(mlp.flat_layout((3, 4, 2))[2], dtype=np.float32)
+    w_off, b_off, size = mlp.flat_layout((3, 4, 2))
+    theta = np.zeros(size, dtype=np.float32)
     X, U = np.zeros((5, 3), np.float32), np.zeros((5, 2), np.float32)
     P = np.broadcast_to(np.eye(2, dtype=np.float32), (5, 2, 2)).copy()
     order = np.zeros((2, 3), dtype=np.int64)
     tic = time.perf_counter()
-    mlp.adam_regression(theta, sizes, X, U, P, order, 1e-3, 0.0, 0.9, 0.999, 1e-8, np.zeros_like(theta),
-                        np.zeros_like(theta), np.zeros(2, np.float32), 1)
+    mlp.adam_regression(theta, sizes, w_off, b_off, X, U, P, order, 1e-3, 0.0, 0.9, 0.999, 1e-8,
+                        np.zeros_like(theta), np.zeros_like(theta), np.zeros(2, np.float32), 1)
     return time.perf_counter() - tic
 
 

@@ -72,23 +72,14 @@ def _forward(theta, sizes, w_off, b_off, x, acts, a_off):
 
 
 @numba.njit(cache=True, nogil=True)
-def _offsets(sizes, B):
-    """Offsets of each layer's weight and bias in theta, and of each activation in the buffer."""
-    L = sizes.shape[0] - 1
-    w_off = np.empty(L, dtype=np.int64)
-    b_off = np.empty(L, dtype=np.int64)
-    a_off = np.empty(L + 1, dtype=np.int64)
-    pos = 0
-    for layer in range(L):
-        w_off[layer] = pos
-        pos += sizes[layer] * sizes[layer + 1]
-        b_off[layer] = pos
-        pos += sizes[layer + 1]
+def _activation_offsets(sizes, B):
+    """Offset of each layer's activations [B, width] in the one activation buffer, and its size."""
+    a_off = np.empty(sizes.shape[0], dtype=np.int64)
     tot = 0
-    for layer in range(L + 1):
+    for layer in range(sizes.shape[0]):
         a_off[layer] = tot
         tot += B * sizes[layer]
-    return w_off, b_off, a_off, tot
+    return a_off, tot
 
 
 @numba.njit(cache=True, nogil=True)
@@ -154,13 +145,14 @@ def _adam_step(theta, grad, exp_avg, exp_avg_sq, t, lr, weight_decay, beta1, bet
 
 
 @numba.njit(cache=True, nogil=True)
-def adam_regression(theta, sizes, X, U, P, order, lr, weight_decay, beta1, beta2, eps,
+def adam_regression(theta, sizes, w_off, b_off, X, U, P, order, lr, weight_decay, beta1, beta2, eps,
                     exp_avg, exp_avg_sq, losses, loss_every):
     """Run ``order.shape[0]`` Adam steps on minibatches ``order[i]`` of (X, U, P), in place.
 
     Args:
-        theta: flat float32 parameters (``flat_layout`` of ``sizes``), updated in place.
+        theta: flat float32 parameters, updated in place.
         sizes: int64 layer widths (d_in, hidden..., d_out).
+        w_off, b_off: int64 offsets of each layer's weight and bias in theta (``flat_layout``).
         X: [n, d_in] normalised states; U: [n, d_out] targets; P: [n, d_out, d_out] symmetric
             weights (float32, C-contiguous).
         order: int64 [steps, B] minibatch rows.
@@ -171,7 +163,7 @@ def adam_regression(theta, sizes, X, U, P, order, lr, weight_decay, beta1, beta2
         loss_every: window length.
     """
     steps, B = order.shape
-    w_off, b_off, a_off, tot = _offsets(sizes, B)
+    a_off, tot = _activation_offsets(sizes, B)
     acts = np.empty(tot, dtype=np.float32)
     grad = np.empty_like(theta)
     xb = np.empty((B, sizes[0]), dtype=np.float32)

@@ -47,7 +47,7 @@ def assert_same(a, b, fields, rtol=1e-10):
 
 
 @pytest.mark.parametrize("B, dX, dU", [(1, 3, 2), (5, 4, 3), (8, 6, 4), (33, 5, 2), (9, 13, 3),
-                                       (3, 21, 4), (12, 22, 5)])
+                                       (3, 21, 4), (12, 22, 5), (2, 27, 3)])
 @pytest.mark.parametrize("reg", [0.0, 0.3])
 def test_lqr_compiled_matches_reference(B, dX, dU, reg):
     rng = np.random.default_rng(B * 100 + dX)
@@ -62,7 +62,7 @@ def test_lqr_compiled_matches_reference(B, dX, dU, reg):
 
 @pytest.mark.parametrize("B, dX, dU, dV", [(1, 3, 2, 1), (6, 4, 2, 3), (8, 6, 4, 4),
                                            (35, 3, 1, 2), (9, 13, 2, 2), (2, 14, 3, 3),
-                                           (10, 20, 2, 2)])
+                                           (10, 20, 2, 2), (1, 26, 3, 2)])
 @pytest.mark.parametrize("mu", [0.0, 0.2])
 def test_game_compiled_matches_reference(B, dX, dU, dV, mu):
     rng = np.random.default_rng(B * 100 + dX + 7)

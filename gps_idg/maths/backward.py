@@ -13,6 +13,7 @@ z = [x; w], w the inputs (w = u for the LQR, [u; v] for the game).
 
 from __future__ import annotations
 
+import math
 from types import ModuleType
 from typing import NamedTuple
 
@@ -51,7 +52,18 @@ class Batch(NamedTuple):
     def shaped(self, arrays: tuple[np.ndarray, ...]) -> list[np.ndarray]:
         """Each [B, ...] array of `arrays` as [*lead, ...] (a view where it allows)."""
         lead = self.lead
+        if len(lead) == 1:  # already so (the reshapes cost a few us of a small pass)
+            return list(arrays)
+        if not lead:
+            return [a[0] for a in arrays]
         return [a.reshape(lead + a.shape[1:]) for a in arrays]
+
+    def inputs(self, Fm, fv, Cm, cv) -> list[np.ndarray]:
+        """The inputs broadcast to [*lead, ...]: the given arrays where they already are."""
+        lead = self.lead
+        if lead == Fm.shape[:-3] == fv.shape[:-2] == Cm.shape[:-3] == cv.shape[:-2]:
+            return [Fm, fv, Cm, cv]
+        return self.shaped(self.arrays)
 
     def terminal(self, Vxx_final, Vx_final) -> tuple[np.ndarray, np.ndarray]:
         """Terminal value Vxx_T [B, dX, dX] (symmetric part of ``Vxx_final``), Vx_T [B, dX];
@@ -79,11 +91,16 @@ def flatten_batch(Fm: np.ndarray, fv: np.ndarray, Cm: np.ndarray, cv: np.ndarray
         raise ValueError(
             f"inconsistent shapes Fm {Fm.shape}, fv {fv.shape}, Cm {Cm.shape}, cv {cv.shape}"
         )
-    lead = np.broadcast_shapes(tuple(lead), fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
-    B = int(np.prod(lead, dtype=int))
+    lead = tuple(lead)
+    if not lead == fv.shape[:-2] == Cm.shape[:-3] == cv.shape[:-2]:
+        lead = np.broadcast_shapes(lead, fv.shape[:-2], Cm.shape[:-3], cv.shape[:-2])
+    B = math.prod(lead)
 
     def flat(a, tail):
-        return np.broadcast_to(a, lead + tail).reshape((B,) + tail)
+        # broadcast_to costs about 7 us a call, most of a small pass's overhead: only where needed
+        if a.shape != lead + tail:
+            a = np.broadcast_to(a, lead + tail)
+        return a.reshape((B,) + tail)
 
     return Batch(lead, flat(Fm, (T, dX, n)), flat(fv, (T, dX)), flat(Cm, (T, n, n)),
                  flat(cv, (T, n)))

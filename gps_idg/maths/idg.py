@@ -227,7 +227,7 @@ def game_backward(
     out = passes.game_pass(*batch.arrays, int(dU), float(mu_u), float(mu_v),
                            *batch.terminal(Vxx_final, Vx_final))
     Kw, kw, Vxx, Vx, u_ok, v_ok, solved = batch.shaped(out)
-    Fm, fv, Cm, cv = batch.shaped(batch.arrays)
+    Fm, fv, Cm, cv = batch.inputs(Fm, fv, Cm, cv)
     return GameResult(
         Ku=Kw[..., :dU, :], ku=kw[..., :dU], Kv=Kw[..., dU:, :], kv=kw[..., dU:], Vxx=Vxx, Vx=Vx,
         u_ok=u_ok, v_ok=v_ok, solved=solved, mu_u=float(mu_u), mu_v=float(mu_v), Fm=Fm, fv=fv,

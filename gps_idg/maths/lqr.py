@@ -236,7 +236,7 @@ def lqr_backward(
     batch = flatten_batch(Fm, fv, Cm, cv)
     out = passes.lqr_pass(*batch.arrays, float(reg), *batch.terminal(Vxx_final, Vx_final))
     K, k, Vxx, Vx, L, Lit, pd = batch.shaped(out)
-    Fm, fv, Cm, cv = batch.shaped(batch.arrays)
+    Fm, fv, Cm, cv = batch.inputs(Fm, fv, Cm, cv)
     return LQRResult(K=K, k=k, Vxx=Vxx, Vx=Vx, Quu_chol=L, Linv_T=Lit, pd=pd, reg=float(reg),
                      Fm=Fm, fv=fv, Cm=Cm, cv=cv)
 

@@ -62,8 +62,10 @@ LANES_MIN_BATCH = 8
 """Smallest batch that goes to the lanes layout (below it the lanes are too short to pay)."""
 LANES_MAX_DX = 20
 """Largest state size (exclusive) that goes to the lanes layout; larger ones go to rows + BLAS."""
-BLAS_MIN_DX = 12
-"""From this state size on, the rows layout computes the Q products in BLAS (dgemm)."""
+BLAS_MIN_DX = 26
+"""From this state size on, the rows layout computes the Q products in BLAS (dgemm); below it
+the loops are faster (one step's Q at dX = 14: 2.4 us against 3.3 us in BLAS for the LQR, 3.0
+against 3.2 for the game; at dX = 26, the peg's, 7.0 against 7.3 and 8.2 against 7.6)."""
 
 
 def use_lanes(B: int, dX: int) -> bool:

@@ -7,6 +7,14 @@ loops. ``lqr_kernel`` and ``game_kernel`` are the sequences of ``lanes`` over th
 helpers (the same names, one problem instead of W lanes): a failing factorisation returns False,
 and the step then gets zero gains and the value of w = 0 (``_zero_policy``). The helpers are
 inlined into the kernels and live in this file with them (see ``lanes``).
+
+The game kernel has a few helpers of its own (``_q_dot``, ``_forward_cols``, ``_u_rows``,
+``_v_rhs``, ``_value_game``): the same arithmetic in the same order as the LQR's helpers and
+the former game kernel (its results are bit-identical to that kernel's), written for speed:
+the BLAS products go into preallocated arrays, and the column sets [x, (u,) 1] are a range
+plus one column instead of an index array, so that the inner loops are contiguous. The LQR
+kernel keeps its helpers unchanged: it is the C-step of every GPS run, whose numbers it would
+otherwise change at the level of rounding.
 """
 
 from __future__ import annotations
@@ -268,32 +276,6 @@ def _store(V, v, G, b, t, Vout, vout, Gout):
 
 
 @njit(**_INLINE)
-def _u_rows(Q, dX, cols_v, Yv, Ru):
-    """``lanes._u_rows`` for one problem: Ru = Q_u[x u 1] + Yv_u'Yv."""
-    dU, dV = Ru.shape[0], Yv.shape[0]
-    for i in range(dU):
-        for jj in range(dX + dU + 1):
-            Ru[i, jj] = Q[dX + i, cols_v[jj]]
-        for r in range(dV):
-            w = Yv[r, dX + i]
-            for jj in range(dX + dU + 1):
-                Ru[i, jj] += w * Yv[r, jj]
-
-
-@njit(**_INLINE)
-def _v_rhs(Yv, Gu, cols_u, dX, Tv):
-    """``lanes._v_rhs`` for one problem: Tv = Yv[x 1] + Yv_u Gu."""
-    dU, dV = Gu.shape[0], Yv.shape[0]
-    for i in range(dV):
-        for j in range(dX + 1):
-            Tv[i, j] = Yv[i, cols_u[j]]
-        for p in range(dU):
-            w = Yv[i, dX + p]
-            for j in range(dX + 1):
-                Tv[i, j] += w * Gu[p, j]
-
-
-@njit(**_INLINE)
 def _join(Gu, Gv, G):
     """The joint gains G = [Gu; Gv] [dU+dV, dX+1]."""
     dU, dV = Gu.shape[0], Gv.shape[0]
@@ -302,6 +284,99 @@ def _join(Gu, Gv, G):
             G[i, j] = Gu[i, j]
         for i in range(dV):
             G[dU + i, j] = Gv[i, j]
+
+
+# The game kernel's own helpers (module docstring).
+
+
+@njit(**_INLINE)
+def _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q):
+    """``_q_blas`` on preallocated arrays (np.dot into P [dX, n], X [n, n], Vf [dX], q [n]: no
+    temporaries per step), with the same BLAS calls on the same operands, so the same numbers
+    bit for bit."""
+    n = Fm.shape[3]
+    F = Fm[b, t]
+    np.dot(V, F, P)
+    np.dot(F.T, P, X)
+    np.dot(V, fv[b, t], Vf)
+    Vf += v
+    np.dot(F.T, Vf, q)
+    for i in range(n):
+        Q[i, n] = cv[b, t, i] + q[i]
+        for j in range(i + 1):
+            Q[i, j] = 0.5 * (Cm[b, t, i, j] + Cm[b, t, j, i]) + X[i, j]
+    _mirror_q(Q)
+
+
+@njit(**_INLINE)
+def _forward_cols(Li, R, ro, nx, last, Y):
+    """Y = Li R[ro:ro+m, [0, ..., nx-1, last]] [m, nx+1] (Li lower triangular)."""
+    m = Li.shape[0]
+    for i in range(m):
+        for jj in range(nx + 1):
+            Y[i, jj] = 0.0
+        for r in range(i + 1):
+            w = Li[i, r]
+            for jj in range(nx):
+                Y[i, jj] += w * R[ro + r, jj]
+            Y[i, nx] += w * R[ro + r, last]
+
+
+@njit(**_INLINE)
+def _u_rows(Q, dX, dU, Yv, Ru):
+    """Ru = Q[u, [x u 1]] + Yv_u' Yv (Yv [dV, dX+dU+1]: the columns x, u, 1)."""
+    dV = Yv.shape[0]
+    n = Q.shape[0] - 1
+    nc = dX + dU
+    for i in range(dU):
+        for jj in range(nc):
+            Ru[i, jj] = Q[dX + i, jj]
+        Ru[i, nc] = Q[dX + i, n]
+        for r in range(dV):
+            w = Yv[r, dX + i]
+            for jj in range(nc + 1):
+                Ru[i, jj] += w * Yv[r, jj]
+
+
+@njit(**_INLINE)
+def _v_rhs(Yv, Gu, dX, Tv):
+    """Tv = Yv[:, [x 1]] + Yv_u Gu (Gu [dU, dX+1])."""
+    dU, dV = Gu.shape[0], Yv.shape[0]
+    last = Yv.shape[1] - 1
+    for i in range(dV):
+        for j in range(dX):
+            Tv[i, j] = Yv[i, j]
+        Tv[i, dX] = Yv[i, last]
+        for p in range(dU):
+            w = Yv[i, dX + p]
+            for j in range(dX + 1):
+                Tv[i, j] += w * Gu[p, j]
+
+
+@njit(**_INLINE)
+def _value_game(Q, Yv, Yu, V, v):
+    """V = Q_xx + Yv_x'Yv_x - Yu_x'Yu_x, v = q_x + Yv_x' yv - Yu_x' yu, with yv, yu the constant
+    columns of Yv [dV, dX+dU+1] and Yu [dU, dX+1]: ``_value_add`` twice in full rows (fixed-length
+    loops; the same sums in the same order, so V is symmetric bit for bit)."""
+    dX = V.shape[0]
+    n = Q.shape[0] - 1
+    lv = Yv.shape[1] - 1
+    lu = Yu.shape[1] - 1
+    for i in range(dX):
+        s = Q[i, n]
+        for j in range(dX):
+            V[i, j] = Q[i, j]
+        for r in range(Yv.shape[0]):
+            w = Yv[r, i]
+            s += w * Yv[r, lv]
+            for j in range(dX):
+                V[i, j] += w * Yv[r, j]
+        for r in range(Yu.shape[0]):
+            w = -Yu[r, i]
+            s += w * Yu[r, lu]
+            for j in range(dX):
+                V[i, j] += w * Yu[r, j]
+        v[i] = s
 
 
 @njit(**_JIT)
@@ -355,7 +430,9 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solv
     B, T, dX, n = Fm.shape
     dV = n - dX - dU
     P = np.empty((dX, n))
+    X = np.empty((n, n))
     Vf = np.empty(dX)
+    q = np.empty(n)
     Q = np.zeros((n + 1, n + 1))
     V = np.empty((dX, dX))
     v = np.empty(dX)
@@ -372,13 +449,14 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solv
     Tv = np.empty((dV, dX + 1))
     G = np.empty((dU + dV, dX + 1))
     N = np.empty((dU + dV, dX + 1))
-    cols_v = _columns(dX + dU, n)  # x, u and constant columns of Q
-    cols_u = _columns(dX, dX + dU)  # x and constant columns of Ru and Yv
     regularised = mu_u != 0.0 or mu_v != 0.0
     for b in range(B):
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
-            _q_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
+            if blas:
+                _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q)
+            else:
+                _q(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q)
             # The saddle flags on the unregularised blocks; the solve on the regularised ones
             # (Lv then holds the factor of -(Qvv - mu_v I)).
             u_ok = _chol(Q, dX, dX, dU, 1.0, 0.0, Lc)
@@ -392,24 +470,21 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solv
             good = good_u and good_v
             if good:
                 _inv(Lv, Lvi)
-                _forward(Lvi, Q, dX + dU, cols_v, Yv)
-                _u_rows(Q, dX, cols_v, Yv, Ru)
+                _forward_cols(Lvi, Q, dX + dU, dX + dU, n, Yv)
+                _u_rows(Q, dX, dU, Yv, Ru)
                 good = _chol(Ru, 0, dX, dU, 1.0, mu_u, Lu)
             solved[b, t] = good
             if good:
                 _inv(Lu, Lui)
-                _forward(Lui, Ru, 0, cols_u, Yu)
+                _forward_cols(Lui, Ru, 0, dX, dX + dU, Yu)
                 _backward(Lui, Yu, Gu, -1.0)
-                _v_rhs(Yv, Gu, cols_u, dX, Tv)
+                _v_rhs(Yv, Gu, dX, Tv)
                 _backward(Lvi, Tv, Gv, 1.0)
                 _join(Gu, Gv, G)
                 if regularised:
                     _policy_value(Q, dX, G, V, v, N)
                 else:
-                    _value_init(Q, V, v)
-                    _value_add(Yv, dX + dU, 1.0, V, v)
-                    _value_add(Yu, dX, -1.0, V, v)
-                    _mirror(V)
+                    _value_game(Q, Yv, Yu, V, v)
             else:
                 _zero_policy(Q, G, V, v)
             _store(V, v, G, b, t, Vout, vout, Gout)

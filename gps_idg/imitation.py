@@ -17,7 +17,11 @@ without noise (and without a disturbance) on every training condition. Per condi
   `network_contact_offset`: the first step at which the peg comes down to the table top (or into
   the hole) and the lateral distance (m) of its bottom from the hole axis then
   (`envs.peg_insertion.table_contact`); an offset above the 5 mm clearance means the peg landed
-  on the table and slid in (or stopped on the rim).
+  on the table and slid in (or stopped on the rim). `teacher_final_speed`,
+  `network_final_speed`, `teacher_final_offset`, `network_final_offset`: how far the peg bottom
+  moves per step over the last 20 steps (m, mean) and its lateral distance (m) from the hole axis
+  at the end (`envs.peg_insertion.final_motion`): a failed rollout whose peg ends slow on the
+  table, centimetres off the axis, is held there by its policy.
 
 Prints a table and writes `imitation.json` (RUN_DIR/imitation.json unless `--out`). Bad input
 (no run directory, no checkpoint, a run without a network) exits 2 with one line `error: ...`.
@@ -89,20 +93,24 @@ def compare(gps: Any) -> list[dict]:
                  action_error_max_step=int(error[m].argmax()))
         records.append(r)
     if gps.task.env == "peg_insertion":
-        from gps_idg.envs.peg_insertion import table_contact
+        from gps_idg.envs.peg_insertion import final_motion, table_contact
 
         for who, s in runs.items():
             step, offset = table_contact(s.X_all[:, 0])  # x_0 .. x_T [M, T+1, dX]
+            speed, final_offset = final_motion(s.X_all[:, 0])
             for m, r in enumerate(records):
                 r[f"{who}_contact_step"] = int(step[m])
                 r[f"{who}_contact_offset"] = None if step[m] < 0 else float(offset[m])
+                r[f"{who}_final_speed"] = float(speed[m])
+                r[f"{who}_final_offset"] = float(final_offset[m])
     return records
 
 
 def _table(records: list[dict]) -> str:
     contact = "teacher_contact_step" in records[0]
     head = ("cond  teacher ok  dist (m)  network ok  dist (m)  action err med / max (step)"
-            + ("  contact step / offset (mm) teacher | network" if contact else ""))
+            + ("  contact step / offset (mm) teacher | network  network at the end: mm/step / offset (mm)"
+               if contact else ""))
     lines = [head]
     for r in records:
         line = (f"{r['condition']:4d}  {str(r['teacher_success']):>10s}  {r['teacher_final_distance']:8.3f}  "
@@ -112,7 +120,8 @@ def _table(records: list[dict]) -> str:
             def at(who):
                 off = r[f"{who}_contact_offset"]
                 return f"{r[f'{who}_contact_step']:3d} / " + ("   -" if off is None else f"{1000 * off:5.1f}")
-            line += f"  {at('teacher')} | {at('network')}"
+            line += (f"  {at('teacher')} | {at('network')}  {1000 * r['network_final_speed']:6.2f} / "
+                     f"{1000 * r['network_final_offset']:5.1f}")
         lines.append(line)
     return "\n".join(lines)
 

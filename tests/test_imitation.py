@@ -10,7 +10,7 @@ import pytest
 
 from gps_idg import imitation, run
 from gps_idg.config import load_experiment, to_dict
-from gps_idg.envs.peg_insertion import EE_POINTS, HOLE_CENTRE, TABLE_TOP_Z, table_contact
+from gps_idg.envs.peg_insertion import EE_POINTS, HOLE_CENTRE, TABLE_TOP_Z, final_motion, table_contact
 from ci_settings import CI_GPS, sets
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +40,7 @@ def test_records_agree_with_the_runs_own_evaluation(mdgps_run, tmp_path):
     for r in rows:
         assert 0.0 <= r["action_error_median"] <= r["action_error_max"]
         assert r["teacher_contact_step"] >= -1 and r["network_contact_step"] >= -1
+        assert r["network_final_speed"] >= 0.0 and r["network_final_offset"] >= 0.0
 
 
 def test_action_error_is_the_teachers_precision_norm_at_its_own_states(mdgps_run):
@@ -90,3 +91,14 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert imitation.main([str(trajopt)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "not a network policy run" in err and err.count("\n") == 1
+
+
+def test_final_motion_is_the_mean_speed_of_the_last_steps_and_the_final_offset():
+    T = 30
+    xs = np.zeros((2, T + 1, 26))
+    xs[..., EE_POINTS.start:EE_POINTS.start + 2] = HOLE_CENTRE + [0.03, 0.0]
+    xs[0, :, EE_POINTS.start] += 0.001 * np.arange(T + 1)  # 1 mm a step all along
+    xs[1, :T - 5, EE_POINTS.start + 1] += np.linspace(0.1, 0.0, T - 5)  # comes to rest 5 steps early
+    speed, offset = final_motion(xs, steps=10)
+    assert speed[0] == pytest.approx(0.001) and speed[1] == pytest.approx(0.1 / (T - 6) * 4 / 10)
+    assert offset[0] == pytest.approx(0.03 + 0.001 * T) and offset[1] == pytest.approx(0.03)

@@ -225,6 +225,25 @@ def table_contact(xs: np.ndarray, margin: float = 0.002) -> tuple[np.ndarray, np
     return step, np.where(step >= 0, offset, np.nan)
 
 
+def final_motion(xs: np.ndarray, steps: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """How a trajectory's peg ends: (speed [...]: the mean distance (m) the peg bottom moves per
+    control step over the last `steps` steps; lateral offset [...] (m) of the peg bottom from the
+    hole axis at the last step).
+
+    A noiseless network rollout that fails with its peg bottom at the table's height, a few
+    centimetres off the axis and moving a fraction of a millimetre per step, has met a state
+    where its stationary policy's torques all but balance the contact forces (docs/gps.md).
+
+    Args:
+      xs: states [..., T+1, dX] (x_0 .. x_T), T >= steps.
+    """
+    bottom = np.asarray(xs)[..., EE_POINTS][..., :3]
+    tail = bottom[..., -steps - 1:, :]
+    speed = np.linalg.norm(np.diff(tail, axis=-2), axis=-1).mean(axis=-1)
+    offset = np.linalg.norm(bottom[..., -1, :2] - HOLE_CENTRE, axis=-1)
+    return speed, offset
+
+
 class PegInsertionEnvironment(base.GpsEnvironment):
     """GpsEnvironment of the peg task, with the end-effector layout for costs."""
 

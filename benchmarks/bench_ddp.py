@@ -2,6 +2,7 @@
 
     python benchmarks/bench_ddp.py                  # peg and youBot, our defaults
     python benchmarks/bench_ddp.py --mu-init 1 --c-accept 0.5    # the settings before issue 16
+    python benchmarks/bench_ddp.py --alphas halving --mu-min 1e-9 --mu-init 1e-9   # crocoddyl's
 
 Both solvers drive the same environment (``gps_idg.envs``): DDP (crocoddyl ``SolverDDP``, the
 optional ``bench`` extra: ``pip install crocoddyl==3.2.1 pin==4.0.0 libpinocchio==4.0.0``) through
@@ -183,15 +184,20 @@ def main() -> None:
     ap.add_argument("--mu-init", type=float, default=None, help="our initial regulariser (default: ours)")
     ap.add_argument("--c-accept", type=float, default=None, help="our acceptance ratio (default: ours)")
     ap.add_argument("--mu-min", type=float, default=None, help="our smallest nonzero regulariser (default: ours)")
+    ap.add_argument("--alphas", choices=["ours", "halving"], default="ours",
+                    help="our line search's step sizes: ours (10^linspace(0, -3, 11), the default) or "
+                         "halving (1, 1/2, ..., 1/512: crocoddyl's)")
     ap.add_argument("--game-gamma", type=float, default=None,
                     help="also run iDG with this gamma (large: a weak adversary, so the game's value "
                          "approaches the minimisation's) with the same settings")
     args = ap.parse_args()
     overrides = {k: v for k, v in (("mu_init", args.mu_init), ("c_accept", args.c_accept),
                                    ("mu_min", args.mu_min)) if v is not None}
+    if args.alphas == "halving":
+        overrides["alphas"] = tuple(0.5**n for n in range(10))
     config = TrajOptConfig(max_iter=args.maxiter, tol_rel=1e-7, **overrides)
     print(f"our settings: mu_init {config.mu_init:g}, mu_min {config.mu_min:g}, c_accept {config.c_accept:g}, "
-          f"schedule {config.schedule}")
+          f"schedule {config.schedule}, alphas {args.alphas}")
     for name in args.tasks:
         env, cost = peg_task() if name == "peg" else youbot_task()
         ddp, ours = [], []

@@ -357,7 +357,7 @@ def _v_rhs(Yv, Gu, dX, Tv):
 def _value_game(Q, Yv, Yu, V, v):
     """V = Q_xx + Yv_x'Yv_x - Yu_x'Yu_x, v = q_x + Yv_x' yv - Yu_x' yu, with yv, yu the constant
     columns of Yv [dV, dX+dU+1] and Yu [dU, dX+1]: ``_value_add`` twice in full rows (fixed-length
-    loops; the same sums in the same order, so V is symmetric bit for bit)."""
+    loops, the same sums in the same order), then the lower triangle mirrored as there."""
     dX = V.shape[0]
     n = Q.shape[0] - 1
     lv = Yv.shape[1] - 1
@@ -377,6 +377,7 @@ def _value_game(Q, Yv, Yu, V, v):
             for j in range(dX):
                 V[i, j] += w * Yu[r, j]
         v[i] = s
+    _mirror(V)
 
 
 @njit(**_JIT)

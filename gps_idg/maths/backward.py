@@ -59,7 +59,9 @@ class Batch(NamedTuple):
         return [a.reshape(lead + a.shape[1:]) for a in arrays]
 
     def inputs(self, Fm, fv, Cm, cv) -> list[np.ndarray]:
-        """The inputs broadcast to [*lead, ...]: the given arrays where they already are."""
+        """The inputs broadcast to [*lead, ...]: the given arrays themselves where they already
+        are (the results keep them for their lazily computed blocks and share their memory, as
+        the broadcast views do otherwise)."""
         lead = self.lead
         if lead == Fm.shape[:-3] == fv.shape[:-2] == Cm.shape[:-3] == cv.shape[:-2]:
             return [Fm, fv, Cm, cv]

@@ -8,13 +8,13 @@ helpers (the same names, one problem instead of W lanes): a failing factorisatio
 and the step then gets zero gains and the value of w = 0 (``_zero_policy``). The helpers are
 inlined into the kernels and live in this file with them (see ``lanes``).
 
-The game kernel has a few helpers of its own (``_q_dot``, ``_forward_cols``, ``_u_rows``,
-``_v_rhs``, ``_value_game``): the same arithmetic in the same order as the LQR's helpers and
-the former game kernel (its results are bit-identical to that kernel's), written for speed:
-the BLAS products go into preallocated arrays, and the column sets [x, (u,) 1] are a range
-plus one column instead of an index array, so that the inner loops are contiguous. The LQR
-kernel keeps its helpers unchanged: it is the C-step of every GPS run, whose numbers it would
-otherwise change at the level of rounding.
+The game kernel has a few helpers of its own (``_q_dot``, ``_u_rows``, ``_v_rhs``,
+``_value_game``), and both kernels take the column sets [x, (u,) 1] as a range plus one column
+(``_forward_cols``) instead of an index array, so that the inner loops are contiguous. They do
+the same arithmetic in the same order as the former kernels, whose results they reproduce bit
+for bit (the LQR kernel is the C-step of every GPS run: its numbers must not move with a
+speed-up); the BLAS products go into preallocated arrays, and the game's value update keeps
+four entries of a row in registers.
 """
 
 from __future__ import annotations
@@ -26,16 +26,6 @@ __all__ = ["lqr_kernel", "game_kernel"]
 
 _JIT = dict(cache=True, fastmath={"contract"})  # fused multiply-add only: NaN, inf keep meaning
 _INLINE = dict(_JIT, inline="always")  # the helpers: inlined into the kernels
-
-
-@njit(**_INLINE)
-def _columns(k, last):
-    """Column indices [0, 1, ..., k-1, last]: the first k columns and one more (the constant)."""
-    cols = np.empty(k + 1, dtype=np.int64)
-    for j in range(k):
-        cols[j] = j
-    cols[k] = last
-    return cols
 
 
 @njit(**_INLINE)
@@ -144,20 +134,6 @@ def _inv(L, Li):
             for r in range(j, i):
                 s -= L[i, r] * Li[r, j]
             Li[i, j] = s / L[i, i]
-
-
-@njit(**_INLINE)
-def _forward(Li, R, ro, cols, Y):
-    """Y = Li R[ro:ro+m, cols] [m, len(cols)] (Li lower triangular)."""
-    m = Li.shape[0]
-    nc = cols.shape[0]
-    for i in range(m):
-        for jj in range(nc):
-            Y[i, jj] = 0.0
-        for r in range(i + 1):
-            w = Li[i, r]
-            for jj in range(nc):
-                Y[i, jj] += w * R[ro + r, cols[jj]]
 
 
 @njit(**_INLINE)
@@ -356,27 +332,47 @@ def _v_rhs(Yv, Gu, dX, Tv):
 @njit(**_INLINE)
 def _value_game(Q, Yv, Yu, V, v):
     """V = Q_xx + Yv_x'Yv_x - Yu_x'Yu_x, v = q_x + Yv_x' yv - Yu_x' yu, with yv, yu the constant
-    columns of Yv [dV, dX+dU+1] and Yu [dU, dX+1]: ``_value_add`` twice in full rows (fixed-length
-    loops, the same sums in the same order), then the lower triangle mirrored as there."""
+    columns of Yv [dV, dX+dU+1] and Yu [dU, dX+1]: ``_value_add`` twice, with the same sums in the
+    same order (each entry: Q, then the rows of Yv, then those of Yu), computed four entries of a
+    row at a time in registers rather than row by row through memory; the lower triangle, then
+    mirrored as there."""
     dX = V.shape[0]
     n = Q.shape[0] - 1
+    mv, mu = Yv.shape[0], Yu.shape[0]
     lv = Yv.shape[1] - 1
     lu = Yu.shape[1] - 1
     for i in range(dX):
         s = Q[i, n]
-        for j in range(dX):
-            V[i, j] = Q[i, j]
-        for r in range(Yv.shape[0]):
-            w = Yv[r, i]
-            s += w * Yv[r, lv]
-            for j in range(dX):
-                V[i, j] += w * Yv[r, j]
-        for r in range(Yu.shape[0]):
-            w = -Yu[r, i]
-            s += w * Yu[r, lu]
-            for j in range(dX):
-                V[i, j] += w * Yu[r, j]
+        for r in range(mv):
+            s += Yv[r, i] * Yv[r, lv]
+        for r in range(mu):
+            s += -Yu[r, i] * Yu[r, lu]
         v[i] = s
+        j = 0
+        while j + 3 <= i:
+            s0, s1, s2, s3 = Q[i, j], Q[i, j + 1], Q[i, j + 2], Q[i, j + 3]
+            for r in range(mv):
+                w = Yv[r, i]
+                s0 += w * Yv[r, j]
+                s1 += w * Yv[r, j + 1]
+                s2 += w * Yv[r, j + 2]
+                s3 += w * Yv[r, j + 3]
+            for r in range(mu):
+                w = -Yu[r, i]
+                s0 += w * Yu[r, j]
+                s1 += w * Yu[r, j + 1]
+                s2 += w * Yu[r, j + 2]
+                s3 += w * Yu[r, j + 3]
+            V[i, j], V[i, j + 1], V[i, j + 2], V[i, j + 3] = s0, s1, s2, s3
+            j += 4
+        while j <= i:
+            s0 = Q[i, j]
+            for r in range(mv):
+                s0 += Yv[r, i] * Yv[r, j]
+            for r in range(mu):
+                s0 += -Yu[r, i] * Yu[r, j]
+            V[i, j] = s0
+            j += 1
     _mirror(V)
 
 
@@ -398,7 +394,6 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     Y = np.empty((dU, dX + 1))
     G = np.empty((dU, dX + 1))
     N = np.empty((dU, dX + 1))
-    cols = _columns(dX, n)  # x and constant columns of the augmented Q
     for b in range(B):
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
@@ -407,7 +402,7 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
             ok[b, t] = okt
             if okt:
                 _inv(L, Li)
-                _forward(Li, Q, dX, cols, Y)
+                _forward_cols(Li, Q, dX, dX, n, Y)
                 _backward(Li, Y, G, -1.0)
                 if reg == 0.0:
                     _value_init(Q, V, v)

@@ -2,7 +2,7 @@
 
 For single problems, small batches and large states (``gps_idg.maths.kernels.use_lanes``): the
 recursion runs on local work arrays, read straight from the inputs and written out once per
-step, with the two Q products in BLAS (dgemm) from dX = ``BLAS_MIN_DX`` on, where BLAS beats the
+step, with the two Q products in BLAS (dgemm) from dX = ``BLAS_MIN_DX`` on, where BLAS ties or beats the
 loops. ``lqr_kernel`` and ``game_kernel`` are the sequences of ``lanes`` over the same step
 helpers (the same names, one problem instead of W lanes): a failing factorisation returns False,
 and the step then gets zero gains and the value of w = 0 (``_zero_policy``). The helpers are

@@ -8,9 +8,9 @@ helpers (the same names, one problem instead of W lanes): a failing factorisatio
 and the step then gets zero gains and the value of w = 0 (``_zero_policy``). The helpers are
 inlined into the kernels and live in this file with them (see ``lanes``).
 
-The game kernel has a few helpers of its own (``_q_dot``, ``_u_rows``, ``_v_rhs``,
-``_value_game``), and both kernels take the column sets [x, (u,) 1] as a range plus one column
-(``_forward_cols``) instead of an index array, so that the inner loops are contiguous. They do
+The game kernel has a few helpers of its own (``_u_rows``, ``_v_rhs``, ``_value_game``), and
+both kernels take the column sets [x, (u,) 1] as a range plus one column (``_forward_cols``)
+instead of an index array, so that the inner loops are contiguous. They do
 the same arithmetic in the same order as the former kernels, whose results they reproduce bit
 for bit (the LQR kernel is the C-step of every GPS run: its numbers must not move with a
 speed-up); the BLAS products go into preallocated arrays, and the game's value update keeps
@@ -85,17 +85,21 @@ def _mirror_q(Q):
             Q[j, i] = Q[i, j]
 
 
-@njit(**_JIT)
-def _q_blas(F, f, C, c, V, v, Q):
-    """``_q`` with the two products in BLAS (dgemm), for the larger state sizes (F [dX, n],
-    f, C, c: one step of one problem)."""
-    n = F.shape[1]
-    X = F.T @ (V @ F)
-    q = c + F.T @ (V @ f + v)
+@njit(**_INLINE)
+def _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q):
+    """``_q`` with V F and F' (V F) in BLAS (dgemm), for the larger state sizes: np.dot into the
+    preallocated P [dX, n], X [n, n], Vf [dX], q [n] (no temporaries per step)."""
+    n = Fm.shape[3]
+    F = Fm[b, t]
+    np.dot(V, F, P)
+    np.dot(F.T, P, X)
+    np.dot(V, fv[b, t], Vf)
+    Vf += v
+    np.dot(F.T, Vf, q)
     for i in range(n):
-        Q[i, n] = q[i]
+        Q[i, n] = cv[b, t, i] + q[i]
         for j in range(i + 1):
-            Q[i, j] = 0.5 * (C[i, j] + C[j, i]) + X[i, j]
+            Q[i, j] = 0.5 * (Cm[b, t, i, j] + Cm[b, t, j, i]) + X[i, j]
     _mirror_q(Q)
 
 
@@ -221,9 +225,10 @@ def _policy_value(Q, o, G, V, v, N):
 
 
 @njit(**_INLINE)
-def _q_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas):
+def _q_any(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q, blas):
+    """``_q_dot`` (``blas``) or ``_q``; X and q are ``_q_dot``'s scratch."""
     if blas:
-        _q_blas(Fm[b, t], fv[b, t], Cm[b, t], cv[b, t], V, v, Q)
+        _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q)
     else:
         _q(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q)
 
@@ -263,25 +268,6 @@ def _join(Gu, Gv, G):
 
 
 # The game kernel's own helpers (module docstring).
-
-
-@njit(**_INLINE)
-def _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q):
-    """``_q_blas`` on preallocated arrays (np.dot into P [dX, n], X [n, n], Vf [dX], q [n]: no
-    temporaries per step), with the same BLAS calls on the same operands, so the same numbers
-    bit for bit."""
-    n = Fm.shape[3]
-    F = Fm[b, t]
-    np.dot(V, F, P)
-    np.dot(F.T, P, X)
-    np.dot(V, fv[b, t], Vf)
-    Vf += v
-    np.dot(F.T, Vf, q)
-    for i in range(n):
-        Q[i, n] = cv[b, t, i] + q[i]
-        for j in range(i + 1):
-            Q[i, j] = 0.5 * (Cm[b, t, i, j] + Cm[b, t, j, i]) + X[i, j]
-    _mirror_q(Q)
 
 
 @njit(**_INLINE)
@@ -385,7 +371,9 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     B, T, dX, n = Fm.shape
     dU = n - dX
     P = np.empty((dX, n))
+    X = np.empty((n, n))
     Vf = np.empty(dX)
+    q = np.empty(n)
     Q = np.zeros((n + 1, n + 1))
     V = np.empty((dX, dX))
     v = np.empty(dX)
@@ -397,7 +385,7 @@ def lqr_kernel(Fm, fv, Cm, cv, reg, Vout, vout, Gout, Lout, Liout, ok, blas):
     for b in range(B):
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
-            _q_any(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q, blas)
+            _q_any(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q, blas)
             okt = _chol(Q, dX, dX, dU, 1.0, reg, L)
             ok[b, t] = okt
             if okt:
@@ -449,10 +437,7 @@ def game_kernel(Fm, fv, Cm, cv, dU, mu_u, mu_v, Vout, vout, Gout, oku, okv, solv
     for b in range(B):
         _load(Vout, vout, b, T, V, v)
         for t in range(T - 1, -1, -1):
-            if blas:
-                _q_dot(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q)
-            else:
-                _q(Fm, fv, Cm, cv, b, t, V, v, P, Vf, Q)
+            _q_any(Fm, fv, Cm, cv, b, t, V, v, P, X, Vf, q, Q, blas)
             # The saddle flags on the unregularised blocks; the solve on the regularised ones
             # (Lv then holds the factor of -(Qvv - mu_v I)).
             u_ok = _chol(Q, dX, dX, dU, 1.0, 0.0, Lc)

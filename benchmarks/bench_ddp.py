@@ -3,6 +3,7 @@
     python benchmarks/bench_ddp.py                  # peg and youBot, our defaults
     python benchmarks/bench_ddp.py --mu-init 1 --c-accept 0.5    # the settings before issue 16
     python benchmarks/bench_ddp.py --alphas halving --mu-min 1e-9 --mu-init 1e-9   # crocoddyl's
+    python benchmarks/bench_ddp.py --tasks peg --game-gamma 1e8 --fd-eps 1e-4 --fd-centered
 
 Both solvers drive the same environment (``gps_idg.envs``): DDP (crocoddyl ``SolverDDP``, the
 optional ``bench`` extra: ``pip install crocoddyl==3.2.1 pin==4.0.0 libpinocchio==4.0.0``) through
@@ -13,7 +14,8 @@ cost's analytic derivatives, one node at a time as crocoddyl calls them; ours
 
 - peg: ``peg_insertion`` condition 0 (T = 100, dX = 26, dU = 7), the GPS task cost of
   ``experiments/peg_mdgps`` (torque + end-effector terms, the final-step term at x_T), from zero
-  torques;
+  torques; ``--fd-eps`` and ``--fd-centered`` set the finite differences of its Jacobians, which
+  both solvers use (docs/idg.md: near a contact they are not smooth);
 - youBot: ``youbot`` goal 0 (T = 150, dX = 6, dU = 4), the running cost of
   ``experiments/youbot_ilqg``, from zero torques.
 
@@ -40,12 +42,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 
-def peg_task() -> tuple[Any, Any]:
-    """The peg environment (condition 0) and its GPS task cost."""
+def peg_task(fd_eps: float = 1e-6, fd_centered: bool = False) -> tuple[Any, Any]:
+    """The peg environment (condition 0, with the given finite differences for its Jacobians)
+    and its GPS task cost."""
     from gps_idg import envs
     from gps_idg.tasks import TaskConfig, build_cost
 
-    env = envs.make("peg_insertion", condition=0)
+    env = envs.make("peg_insertion", condition=0, fd_eps=fd_eps, fd_centered=fd_centered)
     return env, build_cost(TaskConfig(env="peg_insertion"), env)
 
 
@@ -190,6 +193,11 @@ def main() -> None:
     ap.add_argument("--game-gamma", type=float, default=None,
                     help="also run iDG with this gamma (large: a weak adversary, so the game's value "
                          "approaches the minimisation's) with the same settings")
+    ap.add_argument("--fd-eps", type=float, default=1e-6,
+                    help="the peg's finite-difference step for the Jacobians of both solvers (the "
+                         "environment's default 1e-6)")
+    ap.add_argument("--fd-centered", action="store_true",
+                    help="central instead of forward differences for the peg's Jacobians")
     args = ap.parse_args()
     overrides = {k: v for k, v in (("mu_init", args.mu_init), ("c_accept", args.c_accept),
                                    ("mu_min", args.mu_min)) if v is not None}
@@ -199,7 +207,7 @@ def main() -> None:
     print(f"our settings: mu_init {config.mu_init:g}, mu_min {config.mu_min:g}, c_accept {config.c_accept:g}, "
           f"schedule {config.schedule}, alphas {args.alphas}")
     for name in args.tasks:
-        env, cost = peg_task() if name == "peg" else youbot_task()
+        env, cost = peg_task(args.fd_eps, args.fd_centered) if name == "peg" else youbot_task()
         ddp, ours = [], []
         games = []
         with threadpool_limits(1):

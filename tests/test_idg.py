@@ -81,17 +81,21 @@ def test_saddle_inequalities_and_value():
         assert J_v < J_star < J_u
 
 
-def test_large_gamma_reduces_to_lqr():
+@pytest.mark.parametrize("mu", [0.0, 0.3, 5.0])
+def test_large_gamma_reduces_to_lqr(mu):
+    """At a large gamma the game's pass is the LQR pass, regularised alike (mu on Quu, and on
+    Qvv for the maximiser): the iDG peg stall of docs/idg.md is not the game's pass."""
     rng = np.random.default_rng(2)
     dX, dU, dV = 4, 2, 3
     Fm, fv, Cm, cv = random_game(rng, (), 15, dX, dU, dV, gamma=1e9)
     cv[..., dX + dU :] = 0.0
-    res = game_backward(Fm, fv, Cm, cv, dU)
+    res = game_backward(Fm, fv, Cm, cv, dU, mu_u=mu, mu_v=mu)
     n = dX + dU
-    ref = lqr_backward(Fm[..., :n], fv, Cm[..., :n, :n], cv[..., :n])
+    ref = lqr_backward(Fm[..., :n], fv, Cm[..., :n, :n], cv[..., :n], reg=mu)
     np.testing.assert_allclose(res.Ku, ref.K, atol=1e-6)
     np.testing.assert_allclose(res.ku, ref.k, atol=1e-6)
     np.testing.assert_allclose(res.Vxx, ref.Vxx, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(res.expected_change, ref.dJ.sum(axis=0), rtol=1e-6, atol=1e-6)
     assert np.abs(res.Kv).max() < 1e-6
 
 

@@ -32,7 +32,8 @@ Variants (the fit's settings are those of `SStepConfig` unless named):
   its input: whether a time-varying network copies the time-varying teachers better.
 - `teacher_noisy`: not a fit: the teachers' own rollouts with their exploration noise (8 per
   condition), how robust the copied strategy itself is to perturbations of the size of the
-  network's copy error.
+  network's copy error; `teacher_noisy_half`, `teacher_noisy_quarter`: the same with the noise
+  scaled by 0.5 and 0.25 (the same draws, scaled).
 
 Prints one row per variant (triples, success, success where the teacher succeeds, share of
 (seed, iteration) pairs at 4/4, held-out success, median final regression loss, and the
@@ -58,7 +59,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 VARIANTS = ("base", "more_compute", "dagger3", "ensemble5", "equal_trace", "scratch", "scratch_time",
-            "teacher_noisy")
+            "teacher_noisy", "teacher_noisy_half", "teacher_noisy_quarter")
+_NOISE_SCALE = {"teacher_noisy": 1.0, "teacher_noisy_half": 0.5, "teacher_noisy_quarter": 0.25}
 
 
 def _capture(experiment: str, seed: int, iterations: list[int]) -> tuple[object, list[dict], list[dict]]:
@@ -128,10 +130,11 @@ def _variant(name: str, gps, cap: dict, seed: int) -> dict:
 
     cfg, pol = gps.config.sstep, gps.policy
     X, T = cap["X"], cap["X"].shape[2]
-    if name == "teacher_noisy":
+    if name in _NOISE_SCALE:
         teacher = LinearGaussianPolicy(cap["K"], cap["k"], cap["cov"])
         rng = np.random.default_rng([seed, cap["iteration"], 5])
-        noisy = rollout_metrics(gps.envs, sampling.sample(gps.envs, teacher, 8, rng, gps.config.noise))["success"]
+        noise = dataclasses.replace(gps.config.noise, scale=_NOISE_SCALE[name] * gps.config.noise.scale)
+        noisy = rollout_metrics(gps.envs, sampling.sample(gps.envs, teacher, 8, rng, noise))["success"]
         return {"success": [float(r) for r in np.asarray(noisy, dtype=float).mean(axis=1)], "heldout": None,
                 "loss": None}
 
@@ -215,11 +218,11 @@ def summary(rows: list[dict]) -> str:
         held = [r["heldout"] for r in R if r["heldout"] is not None]
         losses = [r["loss"] for r in R if r["loss"] is not None]
         disc = "-"
-        if name not in ("base", "teacher_noisy") and base:
+        if name != "base" and name not in _NOISE_SCALE and base:
             a = np.array([base[(r["seed"], r["iteration"])] for r in R])[te]
             b = S[te] > 0.5
             disc = f"{int((b & ~a).sum())} / {int((a & ~b).sum())}"
-        full = "-" if name == "teacher_noisy" else f"{np.mean(np.all(S > 0.5, axis=1)):.2f}"
+        full = "-" if name in _NOISE_SCALE else f"{np.mean(np.all(S > 0.5, axis=1)):.2f}"
         cells = [name, str(S.size), f"{S.mean():.3f}", f"{S[te].mean():.3f} ({int(te.sum())})", full,
                  f"{np.mean(held):.3f}" if held else "-", f"{np.median(losses):.3f}" if losses else "-", disc]
         lines.append("| " + " | ".join(cells) + " |")

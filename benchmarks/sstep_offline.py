@@ -3,6 +3,7 @@
     python benchmarks/sstep_offline.py --seeds 0-9 --jobs 2          # every variant
     python benchmarks/sstep_offline.py --seeds 0-2 --iterations 9-11 --variants base dagger3
     python benchmarks/sstep_offline.py --experiment peg_robust_idg --variants base teacher_noisy
+    python benchmarks/sstep_offline.py --set gps.num_samples=10 --variants base teacher_noisy
 
 In the GPS loop the teachers and the network shape each other, so a change to the S-step changes
 the whole chaotic path of a run, and a seed study measures the path, not the fit. This script
@@ -63,10 +64,11 @@ VARIANTS = ("base", "more_compute", "dagger3", "ensemble5", "equal_trace", "scra
 _NOISE_SCALE = {"teacher_noisy": 1.0, "teacher_noisy_half": 0.5, "teacher_noisy_quarter": 0.25}
 
 
-def _capture(experiment: str, seed: int, iterations: list[int]) -> tuple[object, list[dict], list[dict]]:
-    """Run the GPS stage of `experiment` for `seed`; return the GPS loop, the S-step inputs of
-    the kept iterations and every iteration's record."""
-    from gps_idg.config import load_experiment
+def _capture(experiment: str, overrides: list[str], seed: int, iterations: list[int]
+             ) -> tuple[object, list[dict], list[dict]]:
+    """Run the GPS stage of `experiment` (with `--set` style `overrides`) for `seed`; return the
+    GPS loop, the S-step inputs of the kept iterations and every iteration's record."""
+    from gps_idg.config import apply_overrides, load_experiment
     from gps_idg.loop.gps import GPS
 
     class Recording(GPS):
@@ -84,7 +86,7 @@ def _capture(experiment: str, seed: int, iterations: list[int]) -> tuple[object,
                                       cov=c.pol_covar.copy(), fit_seed=int(probe.integers(2**31))))
             return super()._s_step(X, remember)
 
-    cfg = load_experiment(str(ROOT / "experiments" / experiment))
+    cfg = apply_overrides(load_experiment(str(ROOT / "experiments" / experiment)), overrides)
     gps = Recording(cfg.gps, cfg.task, seed=seed)
     gps.kept = []  # (set before the first iteration, where the first S-step runs)
     records = [gps.iteration() for _ in range(cfg.gps.iterations)]
@@ -187,13 +189,13 @@ def _variant(name: str, gps, cap: dict, seed: int) -> dict:
     return {"success": train, "heldout": held, "loss": loss}
 
 
-def run_seed(args: tuple[str, int, list[int], list[str]]) -> list[dict]:
+def run_seed(args: tuple[str, list[str], int, list[int], list[str]]) -> list[dict]:
     """Capture one seed and fit every variant at each kept iteration: the per-triple rows."""
-    experiment, seed, iterations, variants = args
+    experiment, overrides, seed, iterations, variants = args
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1, user_api="blas"):
-        gps, kept, records = _capture(experiment, seed, iterations)
+        gps, kept, records = _capture(experiment, overrides, seed, iterations)
         rows = []
         for cap in kept:
             rec = records[cap["iteration"]]
@@ -240,6 +242,8 @@ def main() -> None:
     ap.add_argument("--experiment", default="peg_mdgps",
                     help="an experiment under experiments/ whose GPS stage trains a network (peg_mdgps, "
                          "peg_robust_idg)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a field of the experiment's config, as gps_idg.run --set (repeatable)")
     ap.add_argument("--seeds", default="0-9", help="seeds of the experiment (e.g. 0-9 or 0,3,5)")
     ap.add_argument("--iterations", default="6-11", help="GPS iterations whose S-step is refitted")
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
@@ -248,7 +252,7 @@ def main() -> None:
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     variants = list(dict.fromkeys(["base"] + list(args.variants)))
-    work = [(args.experiment, s, _range(args.iterations), variants) for s in _range(args.seeds)]
+    work = [(args.experiment, args.overrides, s, _range(args.iterations), variants) for s in _range(args.seeds)]
     if args.jobs > 1:
         with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
             rows = [r for part in pool.map(run_seed, work, chunksize=1) for r in part]

@@ -157,7 +157,7 @@ class GPS:
     def _targets(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local controllers' mean actions [M, N, T, dU] at X [M, N, T, dX] and precisions."""
         c = self.local.controllers
-        tgt_mean = np.einsum("mtij,mntj->mnti", c.K, X) + c.k[:, None]
+        tgt_mean = c.mean_actions(X)
         prc = np.broadcast_to(c.inv_pol_covar[:, None], X.shape[:3] + (self.dU, self.dU))
         return tgt_mean, prc
 

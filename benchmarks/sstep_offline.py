@@ -76,14 +76,12 @@ def _capture(experiment: str, overrides: list[str], seed: int, iterations: list[
 
         def _s_step(self, X, remember=False):
             if remember and self.iteration_index in iterations:
-                c = self.local.controllers
-                state = copy.deepcopy(self.rng.bit_generator.state)
                 probe = np.random.Generator(type(self.rng.bit_generator)())
-                probe.bit_generator.state = state
+                probe.bit_generator.state = self.rng.bit_generator.state  # the fit's seed, drawn next
+                # (a LinearGaussianPolicy is immutable, so the teachers need no copy)
                 self.kept.append(dict(iteration=self.iteration_index, X=X.copy(),
                                       policy=copy.deepcopy(self.policy.state_dict()),
-                                      K=c.K.copy(), k=c.k.copy(), prc=c.inv_pol_covar.copy(),
-                                      cov=c.pol_covar.copy(), fit_seed=int(probe.integers(2**31))))
+                                      teacher=self.local.controllers, fit_seed=int(probe.integers(2**31))))
             return super()._s_step(X, remember)
 
     cfg = apply_overrides(load_experiment(str(ROOT / "experiments" / experiment)), overrides)
@@ -95,9 +93,9 @@ def _capture(experiment: str, overrides: list[str], seed: int, iterations: list[
 
 def _targets(cap: dict, X: np.ndarray, prc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The teachers' mean actions at X [M, N, T, dX] and their precisions (or `prc` [M, T, dU, dU])."""
-    P = cap["prc"] if prc is None else prc
-    tgt = np.einsum("mtij,mntj->mnti", cap["K"], X) + cap["k"][:, None]
-    return tgt, np.broadcast_to(P[:, None], X.shape[:3] + P.shape[-2:])
+    teacher = cap["teacher"]
+    P = teacher.inv_pol_covar if prc is None else prc
+    return teacher.mean_actions(X), np.broadcast_to(P[:, None], X.shape[:3] + P.shape[-2:])
 
 
 def _outcome(gps, act_of) -> tuple[list[bool], list[bool]]:
@@ -127,13 +125,12 @@ def _variant(name: str, gps, cap: dict, seed: int) -> dict:
     """Fit (or, for teacher_noisy, roll out) one variant at one kept iteration."""
     from gps_idg import sampling
     from gps_idg.loop.metrics import rollout_metrics
-    from gps_idg.maths.linear_gaussian import LinearGaussianPolicy
     from gps_idg.policies.neural import GaussianMLPPolicy
 
     cfg, pol = gps.config.sstep, gps.policy
     X, T = cap["X"], cap["X"].shape[2]
     if name in _NOISE_SCALE:
-        teacher = LinearGaussianPolicy(cap["K"], cap["k"], cap["cov"])
+        teacher = cap["teacher"]
         rng = np.random.default_rng([seed, cap["iteration"], 5])
         noise = dataclasses.replace(gps.config.noise, scale=_NOISE_SCALE[name] * gps.config.noise.scale)
         noisy = rollout_metrics(gps.envs, sampling.sample(gps.envs, teacher, 8, rng, noise))["success"]
@@ -174,8 +171,9 @@ def _variant(name: str, gps, cap: dict, seed: int) -> dict:
         loss = fit(pol, X, seed_=cap["fit_seed"] + 1,
                    config=dataclasses.replace(cfg, iterations=5000, batch_size=200, weight_decay=0.0, lr=1e-4))
     elif name == "equal_trace":
-        tr = np.trace(cap["prc"], axis1=-2, axis2=-1)  # [M, T]
-        prc = cap["prc"] * (tr.mean(axis=1, keepdims=True) / tr)[..., None, None]
+        P = cap["teacher"].inv_pol_covar
+        tr = np.trace(P, axis1=-2, axis2=-1)  # [M, T]
+        prc = P * (tr.mean(axis=1, keepdims=True) / tr)[..., None, None]
         loss = fit(pol, X, prc=prc)
     else:  # base, dagger3
         loss = fit(pol, X)

@@ -267,9 +267,6 @@ def _join(Gu, Gv, G):
             G[dU + i, j] = Gv[i, j]
 
 
-# The game kernel's own helpers (module docstring).
-
-
 @njit(**_INLINE)
 def _forward_cols(Li, R, ro, nx, last, Y):
     """Y = Li R[ro:ro+m, [0, ..., nx-1, last]] [m, nx+1] (Li lower triangular)."""
@@ -282,6 +279,9 @@ def _forward_cols(Li, R, ro, nx, last, Y):
             for jj in range(nx):
                 Y[i, jj] += w * R[ro + r, jj]
             Y[i, nx] += w * R[ro + r, last]
+
+
+# The game kernel's own helpers (module docstring).
 
 
 @njit(**_INLINE)

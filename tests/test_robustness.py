@@ -296,6 +296,115 @@ def test_interior_transition_refined_by_bisection():
     assert abs(math.log10(double.value / true_star)) < 0.2  # log-log interpolation of 1 + a / gamma
 
 
+def _two_attacks(g: float, weak_from: float, strong: tuple, weak: tuple) -> dict:
+    """The adversary a gamma's search finds: the strong attack (cost, effort) below
+    ``weak_from``, the weak one from there on."""
+    cost, effort = strong if g < weak_from else weak
+    return fake_result(g, [cost] * 4, [effort] * 4)
+
+
+ATTACKS = {
+    # pooled, the strong attack wins below 5.7: 10 passes, sqrt(10) and 10^0.75 fail (the
+    # spare point is the one asked for next)
+    "midpoint passes": dict(weak_from=5.0, strong=(60.0, 4.0), weak=(40.0, 0.5)),
+    # pooled, it wins below 22: 10 fails (its spare, sqrt(10), is not asked for), 10^1.5 passes
+    "midpoint fails": dict(weak_from=20.0, strong=(60.0, 1.0), weak=(40.0, 0.1)),
+}
+
+
+def test_bisection_lookahead_keeps_the_serial_decisions():
+    """With spare points offered for idle workers (``lookahead``), the bisection asks for the
+    same points, in the same order, with the same results and values as without; each offer
+    is the next level of the bisection tree below the asked point, the lower half first."""
+    from gps_idg.stages.robustness_verdict import bisection_candidates
+
+    assert bisection_candidates(1.0, 100.0, 2, 7) == pytest.approx([10.0, 10**0.5, 10**1.5, 10**0.25, 10**0.75,
+                                                                    10**1.25, 10**1.75])
+    assert bisection_candidates(1.0, 100.0, 0, 3) == [10.0], "no level below the last step"
+    rule = absolute(3)
+    for name, attack in ATTACKS.items():
+        serial_calls, done_serial = [], {g: _two_attacks(g, **attack) for g in (1.0, 100.0)}
+
+        def serial(g):
+            serial_calls.append(g)
+            return _two_attacks(g, **attack)
+
+        expected = bisect_gamma_star(done_serial, [1.0, 100.0], serial, 3, rule, pool=True)
+        for lookahead in (1, 3):
+            cache, asked, rounds = {}, [], []
+            done = {g: _two_attacks(g, **attack) for g in (1.0, 100.0)}
+
+            def with_spares(g, spare):
+                asked.append(g)
+                if g not in cache:  # a round: the asked point and the spare ones at once
+                    rounds.append([g, *spare])
+                    assert len(spare) <= lookahead and g not in spare
+                    cache.update({h: _two_attacks(h, **attack) for h in [g, *spare]})
+                return cache[g]
+
+            got = bisect_gamma_star(done, [1.0, 100.0], with_spares, 3, rule, pool=True, lookahead=lookahead)
+            assert got == expected, name
+            assert asked == serial_calls and done == done_serial, name
+            assert rounds[0] == pytest.approx(bisection_candidates(1.0, 100.0, 2, 1 + lookahead)), name
+            if name == "midpoint passes":
+                assert len(rounds) == 2, "the second point was trained alongside the first"
+        assert len(serial_calls) == 3
+
+
+def _fake_gamma(payload: dict) -> dict:
+    """`run_gamma`'s stand-in for `_run_gammas` on a real worker pool: the attack of
+    ``payload["attack"]`` after a short sleep, its start and end times written to
+    ``payload["dir"]``."""
+    import os
+    import time
+
+    start = time.time()
+    time.sleep(0.3)
+    g = payload["gamma"]
+    (Path(payload["dir"]) / f"{g!r}_{os.getpid()}").write_text(f"{start} {time.time()}")
+    return _two_attacks(g, **ATTACKS[payload["attack"]])
+
+
+@pytest.mark.parametrize("attack", list(ATTACKS))
+def test_bisection_on_two_workers_equals_serial(attack, tmp_path, monkeypatch):
+    """The sweep's runner on a real two-worker pool: the idle worker trains the bisection's
+    next point alongside the current one, and the results (and robustness_partial.pt) are
+    those of the serial run; a spare point that the bisection does not ask for is left out."""
+    import types
+
+    from gps_idg import checkpoint
+    from gps_idg.stages import robustness as stage
+
+    monkeypatch.setattr(stage, "run_gamma", _fake_gamma)
+    rob = RobustnessConfig(gammas=(1.0, 100.0), bisection_steps=3)
+    out = {}
+    for workers in (1, 2):
+        d = tmp_path / f"w{workers}"
+        d.mkdir()
+        config = types.SimpleNamespace(robustness=rob, workers=workers, name="fake")
+        done: dict = {}
+        failures = stage._run_gammas(config, {"dir": str(d), "attack": attack}, [1.0, 100.0], done,
+                                     d / "partial.pt", absolute(3), progress=False)
+        assert failures == {}
+        runs = {}
+        for f in d.glob("*_*"):
+            g, pid = f.name.rsplit("_", 1)
+            runs[float(g)] = (int(pid), *map(float, f.read_text().split()))
+        saved = {r["gamma"]: r for r in checkpoint.load(d / "partial.pt")["results"]}
+        out[workers] = done, runs, saved
+    (done1, runs1, saved1), (done2, runs2, saved2) = out[1], out[2]
+    assert done1 == done2 and sorted(saved1) == sorted(saved2) == sorted(done1)
+    assert len(done1) == 5, "two sweep gammas and three bisection points"
+    first, spare = 10.0, 10**0.5  # the first bisection point and the lower half's
+    pid_a, start_a, end_a = runs2[first]
+    pid_b, start_b, end_b = min(((g, r) for g, r in runs2.items() if g == pytest.approx(spare)))[1]
+    assert pid_a != pid_b and start_b < end_a and start_a < end_b, "trained at the same time"
+    if attack == "midpoint passes":
+        assert sorted(runs2) == sorted(runs1), "no wasted run: the spare was the next point"
+    else:
+        assert len(runs2) == len(runs1) + 1 and not any(g == pytest.approx(spare) for g in done2)
+
+
 def test_cost_double_gamma_and_tradeoff_area():
     """A power law ratio = (10 / gamma)^p is a line in (log gamma, log ratio): the interpolated
     doubling gamma and the trapezoidal area are exact for it."""

@@ -21,7 +21,11 @@ attack against the adversary's effort, summarised as the gamma at which the cost
 
 Gammas are independent: each runs from the same seed (common random numbers, which also makes
 the curve smoother), in worker processes when `workers > 1` (`gps_idg.workers.Pool`: they die
-with the run), with results identical to a serial run. Each finished gamma is saved at once to
+with the run), with results identical to a serial run. The bisection asks for one point at a
+time; with idle workers, each round also trains the points that can come next (the next level
+of the bisection tree, the lower half first), kept aside until asked for, so a bisection of 3
+steps takes 2 rounds on 2 workers when the first midpoint passes and 2 or 3 when it fails,
+with the serial run's results. Each finished gamma is saved at once to
 robustness_partial.pt (`--resume` redoes only the others). A gamma whose run raises, or whose
 worker process dies, is retried once, serially; if it fails again it is marked `failed` and the
 sweep goes on: gamma* and the cost figures are computed from the gammas that could be judged
@@ -150,42 +154,66 @@ def _run_gammas(config: Any, payload: dict, gammas: list[float], done: dict[floa
                   dynamic_ncols=True) as bar:
             runner.run(todo, "sweep", bar)
 
-        def bisection_point(g: float) -> dict | None:
-            runner.run([g], "bisection")
+        def bisection_point(g: float, spare: list[float] = ()) -> dict | None:
+            runner.run([g], "bisection", spare=spare)
             return done.get(g)
 
         view = judged(done, rob.pool_adversaries)
         sweep_known = [g for g in gammas if g in done and judge(view[g]) is not None]
-        bisect_gamma_star(done, sweep_known, bisection_point, rob.bisection_steps, judge, rob.pool_adversaries)
+        # Idle workers train the bisection points that come next on either verdict (kept
+        # aside until the bisection asks for them: the results are those of a serial run).
+        bisect_gamma_star(done, sweep_known, bisection_point, rob.bisection_steps, judge, rob.pool_adversaries,
+                          lookahead=max(0, config.workers - 1))
     return runner.failures
 
 
 class _Runner:
     """Runs gammas on a pool (`workers.executor`): each finished one goes into `done` and is saved
     to `partial` at once; a failed one is tried again, alone, and if it fails again it goes to
-    `failures`."""
+    `failures`. Spare gammas (`run`'s `spare`: points a later call may ask for) run alongside on
+    the first attempt and are kept in `spare` (not in `done`, not saved) until asked for; one
+    that fails is dropped and, if asked for, run as any other."""
 
     def __init__(self, pool: Any, payload: dict, name: str, done: dict[float, dict], partial: Path):
         self.pool, self.payload, self.name = pool, payload, name
         self.done, self.partial = done, partial
         self.failures: dict[float, dict] = {}
+        self.spare: dict[float, dict] = {}
 
-    def run(self, gs: list[float], stage: str, bar: Any = None) -> None:
-        """Every gamma of `gs` (in parallel), then each failed one again, one at a time."""
-        first = self._attempt(gs, 1, bar)
+    def run(self, gs: list[float], stage: str, bar: Any = None, spare: Any = ()) -> None:
+        """Every gamma of `gs` (in parallel, with the `spare` gammas not yet known), then each
+        failed one again, one at a time. A gamma of `gs` already in `spare` is taken from
+        there; when all of them are, nothing runs."""
+        for g in [g for g in gs if g in self.spare]:
+            self._finish(g, self.spare.pop(g))
+        gs = [g for g in gs if g not in self.done]
+        if not gs:
+            return
+        extra = [g for g in spare if g not in self.done and g not in self.spare and g not in gs]
+        first = self._attempt(gs, 1, bar, extra)
         for g in sorted(first):
             again = self._attempt([g], 2, bar)
             if g in again:
                 self.failures[g] = {"gamma": g, "stage": stage, "attempts": 2, "error": again[g].error,
                                     "first_error": first[g].error}
 
-    def _attempt(self, gs: list[float], n: int, bar: Any = None) -> dict[float, workers.Outcome]:
-        """Attempt `n` at each of `gs`; saves each finished gamma at once; returns the failures."""
+    def _finish(self, g: float, result: dict) -> None:
+        self.done[g] = result
+        checkpoint.save(self.partial, {"results": [self.done[g] for g in sorted(self.done)]})
+
+    def _attempt(self, gs: list[float], n: int, bar: Any = None,
+                 extra: list[float] = ()) -> dict[float, workers.Outcome]:
+        """Attempt `n` at each of `gs` (and of the spare gammas `extra`, into `spare`); saves each
+        finished gamma of `gs` at once; returns the failures of `gs`."""
         failed = {}
-        for i, outcome in self.pool.map([{**self.payload, "gamma": g, "attempt": n} for g in gs]):
+        every = list(gs) + list(extra)
+        for i, outcome in self.pool.map([{**self.payload, "gamma": g, "attempt": n} for g in every]):
+            if i >= len(gs):
+                if outcome.ok:
+                    self.spare[every[i]] = outcome.value
+                continue
             if outcome.ok:
-                self.done[gs[i]] = outcome.value
-                checkpoint.save(self.partial, {"results": [self.done[g] for g in sorted(self.done)]})
+                self._finish(gs[i], outcome.value)
             else:
                 failed[gs[i]] = outcome
                 print(f"{self.name}: gamma {gs[i]:g} failed (attempt {n} of 2): {outcome.error}"

@@ -30,6 +30,7 @@ __all__ = [
     "cost_double_gamma",
     "tradeoff_area",
     "pooled",
+    "bisection_candidates",
     "judged",
     "bisect_gamma_star",
     "COST_DOUBLE",
@@ -218,10 +219,11 @@ def judged(done: dict[float, dict], pool: bool) -> dict[float, dict]:
 def bisect_gamma_star(
     done: dict[float, dict],
     gammas: Sequence[float],
-    run_gamma: Callable[[float], dict],
+    run_gamma: Callable[..., dict | None],
     steps: int,
     accept: Callable[[dict], bool],
     pool: bool,
+    lookahead: int = 0,
 ) -> tuple[float | None, float | None]:
     """(gamma*, refined gamma*) of a sweep, refined by ``steps`` geometric bisection steps.
 
@@ -239,6 +241,12 @@ def bisect_gamma_star(
     and ``run_gamma`` may return None (the gamma's adversary could not be trained): such a
     gamma counts for neither value, and a bisection point of either kind ends the bisection
     (the bracket cannot be halved past it).
+
+    ``lookahead`` > 0 calls ``run_gamma(mid, spare)`` instead, with ``spare`` the first
+    ``lookahead`` later bisection points that mid's verdict and the ones after it could lead to
+    (``bisection_candidates``), for a caller with idle workers to train alongside mid and keep
+    until asked. The decisions, ``done`` and both values are those of ``lookahead`` 0: a spare
+    point enters ``done`` only when the bisection asks for it.
     """
     def known(gs: Sequence[float]) -> dict[float, bool]:
         view = judged(done, pool)
@@ -254,10 +262,15 @@ def bisect_gamma_star(
     if not steps or not failing:
         return star, star
     lo, hi = max(failing), star
-    for _ in range(steps):
+    for step in range(steps):
         mid = float(np.sqrt(lo * hi))
         if mid not in done:
-            result = run_gamma(mid)
+            if lookahead > 0:
+                spare = [g for g in bisection_candidates(lo, hi, steps - step - 1, lookahead + 1)[1:]
+                         if g not in done][:lookahead]
+                result = run_gamma(mid, spare)
+            else:
+                result = run_gamma(mid)
             if result is None:
                 break
             done[mid] = result
@@ -269,6 +282,25 @@ def bisect_gamma_star(
         else:
             lo = mid
     return star_of(gammas), star_of(list(done))
+
+
+def bisection_candidates(lo: float, hi: float, depth: int, count: int) -> list[float]:
+    """The first ``count`` points of the bisection tree of [lo, hi] in breadth-first order: its
+    midpoint sqrt(lo hi), then the midpoints of the two halves (the lower first: the one the
+    bisection goes to when the midpoint passes), and so on, at most ``depth`` levels below the
+    midpoint."""
+    out: list[float] = []
+    level = [(lo, hi)]
+    for _ in range(depth + 1):
+        following = []
+        for a, b in level:
+            mid = float(np.sqrt(a * b))
+            out.append(mid)
+            if len(out) == count:
+                return out
+            following += [(a, mid), (mid, b)]
+        level = following
+    return out
 
 
 _PER_CONDITION = ("objective", "policy_cost", "effort", "success", "final_distance", "best_iteration",

@@ -304,10 +304,11 @@ def _two_attacks(g: float, weak_from: float, strong: tuple, weak: tuple) -> dict
 
 
 ATTACKS = {
-    # pooled, the strong attack wins below 5.7: 10 passes, sqrt(10) and 10^0.75 fail (the
-    # spare point is the one asked for next)
+    # pooled, the strong attack wins below 5.7: 10 passes (its spare, 10^1.5, is not asked
+    # for), sqrt(10) and 10^0.75 fail
     "midpoint passes": dict(weak_from=5.0, strong=(60.0, 4.0), weak=(40.0, 0.5)),
-    # pooled, it wins below 22: 10 fails (its spare, sqrt(10), is not asked for), 10^1.5 passes
+    # pooled, it wins below 22: 10 fails, 10^1.5 (the spare point: the one asked for next)
+    # passes, 10^1.25 fails
     "midpoint fails": dict(weak_from=20.0, strong=(60.0, 1.0), weak=(40.0, 0.1)),
 }
 
@@ -315,11 +316,11 @@ ATTACKS = {
 def test_bisection_lookahead_keeps_the_serial_decisions():
     """With spare points offered for idle workers (``lookahead``), the bisection asks for the
     same points, in the same order, with the same results and values as without; each offer
-    is the next level of the bisection tree below the asked point, the lower half first."""
+    is the next level of the bisection tree below the asked point, the upper half first."""
     from gps_idg.stages.robustness_verdict import bisection_candidates
 
-    assert bisection_candidates(1.0, 100.0, 2, 7) == pytest.approx([10.0, 10**0.5, 10**1.5, 10**0.25, 10**0.75,
-                                                                    10**1.25, 10**1.75])
+    assert bisection_candidates(1.0, 100.0, 2, 7) == pytest.approx([10.0, 10**1.5, 10**0.5, 10**1.75, 10**1.25,
+                                                                    10**0.75, 10**0.25])
     assert bisection_candidates(1.0, 100.0, 0, 3) == [10.0], "no level below the last step"
     rule = absolute(3)
     for name, attack in ATTACKS.items():
@@ -346,8 +347,9 @@ def test_bisection_lookahead_keeps_the_serial_decisions():
             assert got == expected, name
             assert asked == serial_calls and done == done_serial, name
             assert rounds[0] == pytest.approx(bisection_candidates(1.0, 100.0, 2, 1 + lookahead)), name
-            if name == "midpoint passes":
-                assert len(rounds) == 2, "the second point was trained alongside the first"
+            # three steps in two rounds: the second point was trained alongside the first
+            # ("midpoint fails"), or the third alongside the second ("midpoint passes")
+            assert len(rounds) == 2, name
         assert len(serial_calls) == 3
 
 
@@ -395,11 +397,11 @@ def test_bisection_on_two_workers_equals_serial(attack, tmp_path, monkeypatch):
     (done1, runs1, saved1), (done2, runs2, saved2) = out[1], out[2]
     assert done1 == done2 and sorted(saved1) == sorted(saved2) == sorted(done1)
     assert len(done1) == 5, "two sweep gammas and three bisection points"
-    first, spare = 10.0, 10**0.5  # the first bisection point and the lower half's
+    first, spare = 10.0, 10**1.5  # the first bisection point and the upper half's
     pid_a, start_a, end_a = runs2[first]
     pid_b, start_b, end_b = min(((g, r) for g, r in runs2.items() if g == pytest.approx(spare)))[1]
     assert pid_a != pid_b and start_b < end_a and start_a < end_b, "trained at the same time"
-    if attack == "midpoint passes":
+    if attack == "midpoint fails":
         assert sorted(runs2) == sorted(runs1), "no wasted run: the spare was the next point"
     else:
         assert len(runs2) == len(runs1) + 1 and not any(g == pytest.approx(spare) for g in done2)

@@ -23,8 +23,8 @@ Gammas are independent: each runs from the same seed (common random numbers, whi
 the curve smoother), in worker processes when `workers > 1` (`gps_idg.workers.Pool`: they die
 with the run), with results identical to a serial run. The bisection asks for one point at a
 time; with idle workers, each round also trains the points that can come next (the next level
-of the bisection tree, the lower half first), kept aside until asked for, so a bisection of 3
-steps takes 2 rounds on 2 workers when the first midpoint passes and 2 or 3 when it fails,
+of the bisection tree, the upper half first), kept aside until asked for, so a bisection of 3
+steps takes 2 rounds on 2 workers when the first midpoint fails and 2 or 3 when it passes,
 with the serial run's results. Each finished gamma is saved at once to
 robustness_partial.pt (`--resume` redoes only the others). A gamma whose run raises, or whose
 worker process dies, is retried once, serially; if it fails again it is marked `failed` and the

@@ -286,8 +286,10 @@ def bisect_gamma_star(
 
 def bisection_candidates(lo: float, hi: float, depth: int, count: int) -> list[float]:
     """The first ``count`` points of the bisection tree of [lo, hi] in breadth-first order: its
-    midpoint sqrt(lo hi), then the midpoints of the two halves (the lower first: the one the
-    bisection goes to when the midpoint passes), and so on, at most ``depth`` levels below the
+    midpoint sqrt(lo hi), then the midpoints of the two halves, the upper one first (where the
+    bisection goes when the midpoint fails: the more likely verdict, since a new point is judged
+    under the pool of every adversary found before it; the first midpoint failed in each of 10
+    seeds of peg_robust, docs/robustness.md), and so on, at most ``depth`` levels below the
     midpoint."""
     out: list[float] = []
     level = [(lo, hi)]
@@ -298,7 +300,7 @@ def bisection_candidates(lo: float, hi: float, depth: int, count: int) -> list[f
             out.append(mid)
             if len(out) == count:
                 return out
-            following += [(a, mid), (mid, b)]
+            following += [(mid, b), (a, mid)]
         level = following
     return out
 

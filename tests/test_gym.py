@@ -10,6 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from gps_idg import envs
+import gps_idg.envs.gym  # noqa: F401  (registers the ids 'gps_idg/<name>-v0', docs/envs.md)
 
 
 @pytest.mark.parametrize("name", envs.names())

@@ -11,6 +11,8 @@ higher, between gamma = 1e3 and 1e4 (docs/robustness.md).
 from gps_idg.loop.configs import AdversaryConfig, GPSConfig
 from gps_idg.stages.robustness import PAPER_GAMMAS, RobustnessConfig
 from gps_idg.experiment import ExperimentConfig
+from gps_idg.maths.dynamics import DynamicsConfig
+from gps_idg.maths.priors import GMMPriorConfig
 from gps_idg.tasks import PR2_GAINS, TaskConfig
 
 PENALTY_WEIGHTS = tuple(float(w) for w in 1.0 / PR2_GAINS)
@@ -21,7 +23,11 @@ CONFIG = ExperimentConfig(
     gps=GPSConfig(algorithm="mdgps", iterations=12, num_samples=5),
     robustness=RobustnessConfig(
         gammas=PAPER_GAMMAS + (10.0, 100.0),
-        adversary=AdversaryConfig(iterations=11, penalty_weights=PENALTY_WEIGHTS),
+        # The adversary's mixture fits stop after 2 EM iterations, as the GPS loop's (the seed
+        # study of docs/performance.md: gamma* and the adversaries' strength unchanged in
+        # distribution, the sweep about a fifth faster); both peg sweeps alike.
+        adversary=AdversaryConfig(iterations=11, penalty_weights=PENALTY_WEIGHTS,
+                                  dynamics=DynamicsConfig(prior=GMMPriorConfig(max_clusters=20, max_iter=2))),
     ),
     workers=2,
 )

@@ -287,10 +287,10 @@ def bisect_gamma_star(
 def bisection_candidates(lo: float, hi: float, depth: int, count: int) -> list[float]:
     """The first ``count`` points of the bisection tree of [lo, hi] in breadth-first order: its
     midpoint sqrt(lo hi), then the midpoints of the two halves, the upper one first (where the
-    bisection goes when the midpoint fails: the more likely verdict, since a new point is judged
-    under the pool of every adversary found before it; the first midpoint failed in each of 10
-    seeds of peg_robust, docs/robustness.md), and so on, at most ``depth`` levels below the
-    midpoint."""
+    bisection goes when the midpoint fails, the likelier verdict: a new point is judged under the
+    pool of every adversary found before it; in 20 peg_robust runs the first midpoint failed in
+    12, and 18 of the 20 bisections took 2 rounds of 2 workers this way, against 12 lower half
+    first; docs/robustness.md), and so on, at most ``depth`` levels below the midpoint."""
     out: list[float] = []
     level = [(lo, hi)]
     for _ in range(depth + 1):

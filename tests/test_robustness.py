@@ -399,7 +399,7 @@ def test_bisection_on_two_workers_equals_serial(attack, tmp_path, monkeypatch):
     assert len(done1) == 5, "two sweep gammas and three bisection points"
     first, spare = 10.0, 10**1.5  # the first bisection point and the upper half's
     pid_a, start_a, end_a = runs2[first]
-    pid_b, start_b, end_b = min(((g, r) for g, r in runs2.items() if g == pytest.approx(spare)))[1]
+    pid_b, start_b, end_b = next(r for g, r in runs2.items() if g == pytest.approx(spare))
     assert pid_a != pid_b and start_b < end_a and start_a < end_b, "trained at the same time"
     if attack == "midpoint fails":
         assert sorted(runs2) == sorted(runs1), "no wasted run: the spare was the next point"
